@@ -1,0 +1,8 @@
+"""Make the checkout importable when an app is run as ``python apps/NAME.py`` without installing."""
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))

@@ -1,0 +1,1 @@
+"""segmentation: feature trajectories, the static/dynamic trajectory classifier, and mask refinement."""

@@ -1,0 +1,61 @@
+from dataclasses import dataclass, field
+
+import pytest
+import yaml
+
+from stillsplat.config import ConfigError, load_config, save_config, to_dict
+
+
+@dataclass
+class Inner:
+    lr: float = 0.01
+    steps: int = 10
+    flag: bool = False
+
+
+@dataclass
+class Outer:
+    name: str = "x"
+    inner: Inner = field(default_factory=Inner)
+    sizes: list[int] = field(default_factory=lambda: [1, 2])
+    maybe: float | None = None
+
+
+def test_defaults_file_and_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("name: y\ninner:\n  steps: 20\n")
+    cfg = load_config(Outer, path, ["inner.lr=0.5", "inner.flag=true", "sizes=[3,4,5]", "maybe=2"])
+    assert cfg.name == "y" and cfg.inner.steps == 20 and cfg.inner.lr == 0.5
+    assert cfg.inner.flag is True and cfg.sizes == [3, 4, 5] and cfg.maybe == 2.0
+
+
+def test_bool_override_false_is_false():
+    assert load_config(Outer, None, ["inner.flag=false"]).inner.flag is False
+
+
+def test_unknown_keys_are_named(tmp_path):
+    with pytest.raises(ConfigError, match="inner.nope"):
+        load_config(Outer, None, ["inner.nope=1"])
+    path = tmp_path / "c.yaml"
+    path.write_text("inner:\n  stepz: 3\n")
+    with pytest.raises(ConfigError, match="stepz"):
+        load_config(Outer, path)
+
+
+def test_type_errors_name_the_key():
+    with pytest.raises(ConfigError, match="inner.steps"):
+        load_config(Outer, None, ["inner.steps=abc"])
+    with pytest.raises(ConfigError, match="must look like"):
+        load_config(Outer, None, ["inner.steps"])
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(Outer, tmp_path / "none.yaml")
+
+
+def test_save_round_trip(tmp_path):
+    cfg = load_config(Outer, None, ["inner.lr=0.25"])
+    save_config(cfg, tmp_path / "out.yaml")
+    assert yaml.safe_load((tmp_path / "out.yaml").read_text()) == to_dict(cfg)
+    assert load_config(Outer, tmp_path / "out.yaml") == cfg

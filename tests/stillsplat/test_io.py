@@ -1,0 +1,47 @@
+import json
+
+import numpy as np
+import pytest
+
+from stillsplat.io import atomic_dir, atomic_path, atomic_write_image, atomic_write_json, read_json
+
+
+def test_atomic_path_keeps_old_file_on_error(tmp_path):
+    target = tmp_path / "a.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("crash")
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]
+
+
+def test_atomic_dir_replaces_whole_folder(tmp_path):
+    target = tmp_path / "d"
+    target.mkdir()
+    (target / "stale").write_text("x")
+    with atomic_dir(target) as tmp:
+        (tmp / "new").write_text("y")
+    assert sorted(p.name for p in target.iterdir()) == ["new"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_json_numpy_and_errors(tmp_path):
+    atomic_write_json(tmp_path / "m.json", {"a": np.float32(1.5), "b": np.arange(3)})
+    assert read_json(tmp_path / "m.json") == {"a": 1.5, "b": [0, 1, 2]}
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(ValueError, match="bad.json"):
+        read_json(tmp_path / "bad.json")
+    with pytest.raises(FileNotFoundError, match="none.json"):
+        read_json(tmp_path / "none.json")
+    json.loads((tmp_path / "m.json").read_text())
+
+
+def test_write_mask_png(tmp_path):
+    import cv2
+
+    mask = np.zeros((4, 5), bool)
+    mask[1, 2] = True
+    atomic_write_image(tmp_path / "m.png", mask)
+    back = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
+    assert back.shape == (4, 5) and back[1, 2] == 255 and back.sum() == 255
