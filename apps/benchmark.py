@@ -17,15 +17,29 @@ import _bootstrap  # noqa: F401
 
 # subcommand -> module providing add_arguments(parser) and run(args)
 SUBCOMMANDS = {
-    "raster": ("splatting.benchmark", "speed and memory of the Gaussian rasterizer (forward, backward)"),
-    "cameras": ("recon.benchmark", "camera path, registration and accuracy on DAVIS and synthetic clips"),
-    "masks": ("segmentation.benchmark", "dynamic-mask accuracy / IoU / precision / recall on DAVIS"),
-    "recon": ("stillsplat.benchmark", "static-scene PSNR/SSIM with predicted vs ground-truth masks"),
+    "raster": (
+        "splatting.benchmark",
+        "speed and memory of the Gaussian rasterizer (forward, backward)",
+    ),
+    "cameras": (
+        "recon.benchmark",
+        "camera path, registration and accuracy on DAVIS and synthetic clips",
+    ),
+    "masks": (
+        "segmentation.benchmark",
+        "dynamic-mask accuracy / IoU / precision / recall on DAVIS",
+    ),
+    "recon": (
+        "stillsplat.benchmark",
+        "static-scene PSNR/SSIM with predicted vs ground-truth masks",
+    ),
 }
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     modules = {}
     for name, (module_name, help_text) in SUBCOMMANDS.items():

@@ -34,7 +34,13 @@ PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN", "staticnes
 
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+SH_C2 = (
+    1.0925484305920792,
+    -1.0925484305920792,
+    0.31539156525252005,
+    -1.0925484305920792,
+    0.5462742152960396,
+)
 SH_C3 = (
     -0.5900435899266435,
     2.890611442640554,
@@ -76,7 +82,9 @@ def eval_sh(coeffs: Tensor, dirs: Tensor, degree: int) -> Tensor:
     result = SH_C0 * coeffs[:, 0]
     if degree > 0:
         x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-        result = result - SH_C1 * y * coeffs[:, 1] + SH_C1 * z * coeffs[:, 2] - SH_C1 * x * coeffs[:, 3]
+        result = (
+            result - SH_C1 * y * coeffs[:, 1] + SH_C1 * z * coeffs[:, 2] - SH_C1 * x * coeffs[:, 3]
+        )
         if degree > 1:
             xx, yy, zz = x * x, y * y, z * z
             xy, yz, xz = x * y, y * z, x * z
@@ -184,7 +192,9 @@ def check_params(params: Params) -> int:
         if tuple(params[k].shape) != shape:
             raise ValueError(f"params[{k!r}] has shape {tuple(params[k].shape)}, expected {shape}")
     if params["sh0"].shape != (n, 1, 3) or params["shN"].ndim != 3 or params["shN"].shape[0] != n:
-        raise ValueError(f"sh0 {tuple(params['sh0'].shape)} / shN {tuple(params['shN'].shape)} must be [N,1,3] / [N,K-1,3]")
+        raise ValueError(
+            f"sh0 {tuple(params['sh0'].shape)} / shN {tuple(params['shN'].shape)} must be [N,1,3] / [N,K-1,3]"
+        )
     sh_degree_of(params)
     return n
 
@@ -196,7 +206,17 @@ def check_params(params: Params) -> int:
 def _ply_names(num_rest: int) -> list[str]:
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     names += [f"f_rest_{i}" for i in range(3 * num_rest)]
-    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", "staticness"]
+    names += [
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+        "staticness",
+    ]
     return names
 
 
@@ -205,7 +225,9 @@ def save_ply(params: Params, path: str | Path) -> None:
     from plyfile import PlyData, PlyElement
 
     n = check_params(params)
-    p = {k: v.detach().cpu().to(torch.float32).numpy() for k, v in params.items() if k in PARAM_NAMES}
+    p = {
+        k: v.detach().cpu().to(torch.float32).numpy() for k, v in params.items() if k in PARAM_NAMES
+    }
     num_rest = p["shN"].shape[1]
     cols = [
         p["means"],
@@ -249,7 +271,9 @@ def load_ply(path: str | Path, device: str | torch.device = "cpu") -> Params:
     def col(name: str) -> np.ndarray:
         return np.asarray(v[name], dtype=np.float32)
 
-    rest = sorted((nm for nm in names if nm.startswith("f_rest_")), key=lambda s: int(s.split("_")[-1]))
+    rest = sorted(
+        (nm for nm in names if nm.startswith("f_rest_")), key=lambda s: int(s.split("_")[-1])
+    )
     if len(rest) % 3:
         raise ValueError(f"{path}: {len(rest)} f_rest properties is not a multiple of 3")
     num_rest = len(rest) // 3

@@ -101,9 +101,7 @@ def _build(cls: type[T], data: dict, prefix: str = "") -> T:
     unknown = sorted(set(data) - names)
     if unknown:
         where = prefix or cls.__name__
-        raise ConfigError(
-            f"unknown key(s) {unknown} in {where}; valid keys: {sorted(names)}"
-        )
+        raise ConfigError(f"unknown key(s) {unknown} in {where}; valid keys: {sorted(names)}")
     kwargs = {}
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else name
@@ -176,7 +174,9 @@ def load_config(
             node = node[k]
         if keys[-1] not in node:
             valid = sorted(node)
-            raise ConfigError(f"override {text!r}: unknown key {'.'.join(keys)}; valid here: {valid}")
+            raise ConfigError(
+                f"override {text!r}: unknown key {'.'.join(keys)}; valid here: {valid}"
+            )
         node[keys[-1]] = value
     return _build(cls, data)
 
@@ -186,7 +186,9 @@ def save_config(cfg: Any, path: str | Path) -> None:
     atomic_write_text(Path(path), yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, default_config: str | None = None) -> None:
+def add_config_arguments(
+    parser: argparse.ArgumentParser, default_config: str | None = None
+) -> None:
     """Add ``--config PATH`` and repeatable ``--set KEY=VALUE`` to a parser."""
     parser.add_argument(
         "--config",

@@ -17,7 +17,12 @@ from splatting.gaussians import (
 
 def random_params(n=50, degree=2, seed=0):
     g = torch.Generator().manual_seed(seed)
-    p = new_params(torch.randn(n, 3, generator=g), torch.rand(n, 3, generator=g), torch.rand(n, 3, generator=g) + 0.1, sh_degree=degree)
+    p = new_params(
+        torch.randn(n, 3, generator=g),
+        torch.rand(n, 3, generator=g),
+        torch.rand(n, 3, generator=g) + 0.1,
+        sh_degree=degree,
+    )
     p["quats"] = torch.randn(n, 4, generator=g)
     p["shN"] = torch.randn_like(p["shN"])
     p["staticness"] = torch.randn(n, generator=g)
@@ -40,7 +45,17 @@ def test_ply_has_inria_fields(tmp_path):
     names = [prop.name for prop in PlyData.read(str(tmp_path / "g.ply"))["vertex"].properties]
     expected = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     expected += [f"f_rest_{i}" for i in range(9)]
-    expected += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", "staticness"]
+    expected += [
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+        "staticness",
+    ]
     assert names == expected
 
 
@@ -77,7 +92,9 @@ def test_check_params_shapes():
 def test_rotmat_orthonormal_and_covariance():
     q = torch.randn(10, 4, dtype=torch.float64)
     R = quat_to_rotmat(q)
-    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(10, 3, 3), atol=1e-12)
+    assert torch.allclose(
+        R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(10, 3, 3), atol=1e-12
+    )
     assert torch.allclose(torch.linalg.det(R), torch.ones(10, dtype=torch.float64))
     s = torch.rand(10, 3, dtype=torch.float64) + 0.1
     C = covariances(q, s)
