@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["RasterSettings", "RenderOutput", "rasterize", "project_gaussians"]
+__all__ = ["RasterSettings", "RenderOutput", "count_pairs", "project_gaussians", "rasterize"]
 
 
 @dataclass(frozen=True)
@@ -329,8 +329,10 @@ def _below_to_zero(x: Tensor, bound: float) -> Tensor:
 
 def _block_alpha(k: Tensor, basis_t: Tensor, tiles: int, L: int, s: RasterSettings) -> Tensor:
     """Unclamped alpha' [Tc, L, P] of a block, 0 where below alpha_min."""
-    alpha = torch.mm(k, basis_t).view(tiles, L, -1).exp_()
-    return _below_to_zero(alpha, s.alpha_min)
+    log_alpha = torch.mm(k, basis_t).view(tiles, L, -1)
+    # values far below the cut-off would underflow to denormals, which are very slow on CPUs
+    log_alpha.clamp_(min=math.log(s.alpha_min) - 2.0)
+    return _below_to_zero(log_alpha.exp_(), s.alpha_min)
 
 
 def _block_transmittance(
@@ -583,6 +585,34 @@ def rasterize(
         num_entries=plan.num_entries,
         num_cells=int(num_cells),
     )
+
+
+@torch.no_grad()
+def count_pairs(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    staticness: Tensor,
+    T_cam_world: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    settings: RasterSettings = RasterSettings(),
+) -> int:
+    """Number of (pixel, Gaussian) pairs with alpha' >= alpha_min (work statistics only)."""
+    means2d, conics, z, valid = project_gaussians(
+        means, quats, scales, T_cam_world, K, width, height, settings.eps2d, settings.near
+    )
+    plan = _bin(means2d, conics, opacities, z, valid, width, height, settings)
+    k, *_ = _slot_inputs(plan, means2d, conics, opacities, staticness, colors, z, settings)
+    basis_t = _lane_basis(settings, means.dtype, means.device).T.contiguous()
+    total = 0
+    for tiles, off, L in plan.chunks:
+        tc = tiles.numel()
+        total += int((_block_alpha(k[off : off + tc * L], basis_t, tc, L, settings) > 0).sum())
+    return total
 
 
 def bench_scene(

@@ -1,0 +1,228 @@
+import math
+
+import pytest
+import torch
+
+from splatting import strategy
+from splatting.gaussians import new_params
+from splatting.losses import psnr
+from splatting.strategy import DensifyConfig
+from splatting.train import TrainConfig, TrainViews, render_views, scene_scale, se3_exp, train
+
+
+def look_at(eye: torch.Tensor, target: torch.Tensor = torch.zeros(3)) -> torch.Tensor:
+    """T_cam_world of an OpenCV camera at ``eye`` looking at ``target`` (world y points down)."""
+    f = torch.nn.functional.normalize(target - eye, dim=0)
+    r = torch.nn.functional.normalize(torch.linalg.cross(f, torch.tensor([0.0, -1.0, 0.0])), dim=0)
+    d = torch.linalg.cross(f, r)
+    R = torch.stack([r, d, f])
+    T = torch.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
+def orbit(views: int, radius: float = 3.0) -> torch.Tensor:
+    Ts = []
+    for i in range(views):
+        a = 2 * math.pi * i / views
+        el = 0.3 * math.sin(3 * a)
+        eye = torch.tensor(
+            [
+                radius * math.cos(a) * math.cos(el),
+                radius * math.sin(el),
+                radius * math.sin(a) * math.cos(el),
+            ]
+        )
+        Ts.append(look_at(eye))
+    return torch.stack(Ts)
+
+
+def gt_scene(n=150, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    p = new_params(
+        torch.randn(n, 3, generator=g) * 0.5,
+        torch.rand(n, 3, generator=g),
+        torch.exp(torch.randn(n, 3, generator=g) * 0.3 - 2.5),
+        opacity=0.8,
+    )
+    p["quats"] = torch.randn(n, 4, generator=g)
+    return p
+
+
+W, H = 64, 48
+K = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+
+FAST = dict(
+    lr_means=8e-4, lr_means_final=8e-6, lr_sh0=1e-2, lr_scales=1e-2, lr_quats=2e-3, sh_degree=0
+)
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    gt = gt_scene()
+    Ts = orbit(24)
+    Ks = K.expand(24, 3, 3)
+    imgs = render_views(gt, Ts, Ks, W, H)
+    return gt, Ts, Ks, imgs
+
+
+def perturbed(gt, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    n = gt["means"].shape[0]
+    p = {k: v.clone() for k, v in gt.items()}
+    p["means"] += 0.05 * torch.randn(n, 3, generator=g)
+    p["sh0"] = torch.zeros_like(p["sh0"])
+    p["scales"] += 0.3 * torch.randn(n, 3, generator=g)
+    p["opacities"] = torch.zeros(n)
+    p["quats"] = torch.randn(n, 4, generator=g)
+    return p
+
+
+def test_fit_known_scene_held_out_psnr(dataset):
+    gt, Ts, Ks, imgs = dataset
+    train_ids = [i for i in range(24) if i % 6]
+    test_ids = [i for i in range(24) if i % 6 == 0]
+    init = perturbed(gt)
+    before = [
+        psnr(a, b)
+        for a, b in zip(render_views(init, Ts[test_ids], Ks[test_ids], W, H), imgs[test_ids])
+    ]
+    cfg = TrainConfig(
+        iterations=800,
+        densify=DensifyConfig(
+            start=100, every=100, reset_every=0, stop_fraction=0.6, max_gaussians=2000
+        ),
+        **FAST,
+    )
+    res = train(
+        init, TrainViews(imgs[train_ids], Ks[train_ids], Ts[train_ids]), cfg, progress=False
+    )
+    after = [
+        psnr(a, b)
+        for a, b in zip(render_views(res.params, Ts[test_ids], Ks[test_ids], W, H), imgs[test_ids])
+    ]
+    assert max(before) < 20
+    assert min(after) >= 30, after
+    assert res.params["means"].shape[0] > 150  # densification grew the model
+    assert res.curve[-1]["step"] == 800
+
+
+def test_training_is_deterministic(dataset):
+    gt, Ts, Ks, imgs = dataset
+    views = TrainViews(imgs[:6], Ks[:6], Ts[:6])
+    cfg = TrainConfig(iterations=30, densify=DensifyConfig(start=10, every=10), **FAST)
+    a = train(perturbed(gt), views, cfg, progress=False)
+    b = train(perturbed(gt), views, cfg, progress=False)
+    for k in a.params:
+        assert torch.equal(a.params[k], b.params[k]), k
+
+
+def test_checkpoint_resume_matches_uninterrupted(dataset, tmp_path):
+    gt, Ts, Ks, imgs = dataset
+    views = TrainViews(imgs[:6], Ks[:6], Ts[:6])
+    cfg = TrainConfig(
+        iterations=40, checkpoint_every=10, densify=DensifyConfig(start=5, every=10), **FAST
+    )
+    full = train(perturbed(gt), views, cfg, progress=False)
+
+    def crash(step, _params):
+        if step == 25:
+            raise KeyboardInterrupt
+
+    ckpt = tmp_path / "ckpt.pt"
+    with pytest.raises(KeyboardInterrupt):
+        train(perturbed(gt), views, cfg, progress=False, checkpoint=ckpt, callback=crash)
+    assert ckpt.is_file()
+    resumed = train(perturbed(gt), views, cfg, progress=False, checkpoint=ckpt)
+    for k in full.params:
+        assert torch.allclose(full.params[k], resumed.params[k], atol=1e-6), k
+    assert [c["step"] for c in resumed.curve] == [c["step"] for c in full.curve]
+
+
+def test_pose_refinement_recovers_perturbed_camera(dataset):
+    gt, Ts, Ks, imgs = dataset
+    T_noisy = se3_exp(torch.tensor([[0.03, -0.02, 0.02, 0.01, -0.015, 0.01]])) @ Ts[:1]
+    cfg = TrainConfig(
+        iterations=150,
+        pose_refine=True,
+        lr_pose=2e-3,
+        lr_means=0,
+        lr_scales=0,
+        lr_quats=0,
+        lr_opacities=0,
+        lr_sh0=0,
+        lr_shN=0,
+        lr_staticness=0,
+        ssim_lambda=0.0,
+        densify=DensifyConfig(enabled=False),
+    )
+    res = train(gt, TrainViews(imgs[:1], Ks[:1], T_noisy), cfg, progress=False)
+    err_before = (T_noisy[0] - Ts[0]).abs().max()
+    err_after = (res.T_cam_world[0] - Ts[0]).abs().max()
+    assert err_after < 0.3 * err_before, (err_before, err_after)
+
+
+def test_loss_weights_exclude_pixels(dataset):
+    gt, Ts, Ks, imgs = dataset
+    corrupted = imgs[:8].clone()
+    corrupted[:, 10:30, 20:45] = torch.tensor([1.0, 0.0, 1.0])  # a "moving object"
+    weights = torch.ones(8, H, W)
+    weights[:, 8:32, 18:47] = 0
+    cfg = TrainConfig(iterations=120, densify=DensifyConfig(enabled=False), **FAST)
+    masked = train(gt, TrainViews(corrupted, Ks[:8], Ts[:8], weights), cfg, progress=False)
+    plain = train(gt, TrainViews(corrupted, Ks[:8], Ts[:8]), cfg, progress=False)
+    region = torch.zeros(H, W, dtype=torch.bool)
+    region[10:30, 20:45] = True
+    r_masked = render_views(masked.params, Ts[:8], Ks[:8], W, H)
+    r_plain = render_views(plain.params, Ts[:8], Ks[:8], W, H)
+    p_masked = sum(psnr(a, b, region) for a, b in zip(r_masked, imgs[:8])) / 8
+    p_plain = sum(psnr(a, b, region) for a, b in zip(r_plain, imgs[:8])) / 8
+    assert p_masked > p_plain + 5
+
+
+def test_strategy_ops_keep_optimizer_in_step():
+    p = {k: v.requires_grad_(True) for k, v in gt_scene(10).items()}
+    opts = {k: torch.optim.Adam([v], lr=0.01) for k, v in p.items()}
+    loss = sum((v**2).sum() for v in p.values())
+    loss.backward()
+    for o in opts.values():
+        o.step()
+    mask = torch.zeros(10, dtype=torch.bool)
+    mask[[1, 4]] = True
+    strategy.duplicate(p, opts, mask)
+    assert p["means"].shape[0] == 12 and torch.equal(p["means"][10], p["means"][1])
+    split = torch.zeros(12, dtype=torch.bool)
+    split[0] = True
+    strategy.split(p, opts, split, torch.Generator().manual_seed(0))
+    assert p["means"].shape[0] == 13
+    assert (
+        torch.allclose(p["scales"][-1], p["scales"][-2])
+        and p["scales"][-1][0] < p["scales"][0][0] + 1
+    )
+    strategy.remove(p, opts, torch.arange(13) < 3)
+    assert p["means"].shape[0] == 10
+    for k, v in p.items():
+        st = opts[k].state[v]
+        assert st["exp_avg"].shape == v.shape and opts[k].param_groups[0]["params"][0] is v
+    for o in opts.values():  # the optimizer still works on the edited tensors
+        o.zero_grad()
+    sum((v**2).sum() for v in p.values()).backward()
+    for o in opts.values():
+        o.step()
+
+
+def test_scene_scale_for_rotation_only_cameras():
+    T = torch.eye(4).expand(5, 4, 4).clone()
+    means = torch.randn(100, 3) + torch.tensor([0, 0, 10.0])
+    assert scene_scale(T, means) == pytest.approx(2.5, rel=0.1)
+
+
+def test_views_shape_checks():
+    with pytest.raises(ValueError, match="weights"):
+        TrainViews(
+            torch.zeros(2, 4, 5, 3),
+            torch.eye(3).expand(2, 3, 3),
+            torch.eye(4).expand(2, 4, 4),
+            torch.ones(2, 4, 4),
+        )
