@@ -1,0 +1,90 @@
+"""Initial Gaussians from per-frame depth and cameras, on the static, confident pixels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from splatting.gaussians import Params, new_params
+
+
+@dataclass
+class InitConfig:
+    stride: int = 4  # sample every stride-th pixel in x and y
+    max_points: int = 60000
+    min_confidence: float = 0.3  # depth confidence below this is not used
+    static_threshold: float = 0.5  # pixels with static weight below this are not used
+    opacity: float = 0.1
+    staticness: float = 0.99
+    scale_neighbours: int = 3  # initial scale = RMS distance to this many nearest points
+    sh_degree: int = 3
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
+    """World points [M, 3] of pixels (us, vs) (integer indices, centres at +0.5) with depth [H, W]."""
+    z = depth[vs, us].astype(np.float64)
+    x = (us + 0.5 - K[0, 2]) / K[0, 0] * z
+    y = (vs + 0.5 - K[1, 2]) / K[1, 1] * z
+    pc = np.stack([x, y, z], axis=1)
+    T_world_cam = np.linalg.inv(T_cam_world)
+    return pc @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def init_from_depth(
+    frames: np.ndarray,  # [V, H, W, 3] uint8
+    depth: np.ndarray,  # [V, H, W] float, 0 = unknown
+    confidence: np.ndarray,  # [V, H, W] in [0, 1]
+    K: np.ndarray,  # [V, 3, 3]
+    T_cam_world: np.ndarray,  # [V, 4, 4]
+    static_weight: np.ndarray | None = None,  # [V, H, W], 1 = static
+    cfg: InitConfig | None = None,
+    *,
+    seed: int = 0,
+    extra_points: tuple[np.ndarray, np.ndarray] | None = None,  # (xyz [P, 3], rgb [P, 3] uint8)
+) -> Params:
+    """Gaussians at back-projected static pixels (and optional sparse points), colours from the frames,
+    isotropic scales from nearest-neighbour spacing. Returns float32 raw parameters on the CPU."""
+    cfg = cfg or InitConfig()
+    V, H, W = depth.shape
+    if frames.shape[:3] != (V, H, W) or confidence.shape != (V, H, W):
+        raise ValueError(f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree")
+    rng = np.random.default_rng(seed)
+    pts, cols = [], []
+    s = max(1, cfg.stride)
+    for v in range(V):
+        # a per-frame offset of the sampling grid avoids stacking samples on the same rays
+        oy, ox = (v * 7) % s, (v * 3) % s
+        vs, us = np.mgrid[oy:H:s, ox:W:s]
+        vs, us = vs.ravel(), us.ravel()
+        ok = (depth[v, vs, us] > 0) & (confidence[v, vs, us] >= cfg.min_confidence)
+        if static_weight is not None:
+            ok &= static_weight[v, vs, us] >= cfg.static_threshold
+        vs, us = vs[ok], us[ok]
+        if len(vs) == 0:
+            continue
+        pts.append(backproject(depth[v], K[v], T_cam_world[v], us, vs))
+        cols.append(frames[v, vs, us])
+    if extra_points is not None and len(extra_points[0]):
+        pts.append(np.asarray(extra_points[0], np.float64))
+        cols.append(np.asarray(extra_points[1], np.uint8))
+    if not pts:
+        raise ValueError("init_from_depth: no pixel has usable depth (all unknown, low confidence or dynamic)")
+    xyz = np.concatenate(pts)
+    rgb = np.concatenate(cols)
+    if len(xyz) > cfg.max_points:
+        keep = rng.choice(len(xyz), cfg.max_points, replace=False)
+        xyz, rgb = xyz[keep], rgb[keep]
+    k = min(cfg.scale_neighbours + 1, len(xyz))
+    if k > 1:
+        dist, _ = cKDTree(xyz).query(xyz, k=k)
+        d = np.sqrt((dist[:, 1:] ** 2).mean(axis=1))
+        d = np.clip(d, np.percentile(d, 1) + 1e-9, np.percentile(d, 99))
+    else:
+        d = np.full(len(xyz), 0.01)
+    means = torch.from_numpy(xyz.astype(np.float32))
+    colors = torch.from_numpy(rgb.astype(np.float32) / 255.0)
+    scales = torch.from_numpy(np.repeat(d[:, None], 3, axis=1).astype(np.float32))
+    return new_params(means, colors, scales, opacity=cfg.opacity, staticness=cfg.staticness, sh_degree=cfg.sh_degree)

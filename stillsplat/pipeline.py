@@ -1,0 +1,418 @@
+"""The whole pipeline: video -> geometry -> dynamic masks -> static 3DGS -> renders -> metrics.
+
+Stages and what they write into OUT (see DESIGN.md):
+
+    frames     OUT/frames/00000.jpg, OUT/scene.json   input frames at the working resolution
+    tracks     OUT/tracks.npz                         dense point tracks
+    cameras    OUT/cameras.json, OUT/colmap/sparse/0  intrinsics + poses, sparse points
+    depth      OUT/depth.npz                          depth + confidence
+    masks      OUT/masks/, OUT/masks_coarse/          dynamic masks (predicted, GT or none)
+    splat      OUT/gaussians.ply                      the static scene (staticness-aware 3DGS)
+    renders    OUT/renders/00000.png                  static-scene renders at the input views
+    metrics    OUT/metrics.json                       timings, memory, curve, quality figures
+
+Every stage is resumable (``stillsplat.stages``); training also checkpoints inside its stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+
+from recon.depth import DepthConfig, estimate_depth
+from recon.io import SceneConfig, load_scene
+from recon.sfm import CameraConfig, estimate_cameras
+from recon.tracks import TrackConfig, compute_tracks
+from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
+from segmentation.masks import SegmentationConfig, segment_video
+from segmentation.metrics import mask_metrics
+from splatting.gaussians import load_ply, save_ply
+from splatting.init import InitConfig, init_from_depth
+from splatting.losses import psnr, ssim
+from splatting.train import TrainConfig, TrainViews, render_views, train
+from stillsplat.config import save_config, to_dict
+from stillsplat.io import atomic_dir, atomic_save_npz, atomic_write_image, atomic_write_json, read_json
+from stillsplat.stages import StageRunner, fingerprint
+
+MaskMode = Literal["pred", "gt", "none"]
+
+
+@dataclass
+class SplatConfig:
+    width: int = 0  # training/render width (0 = the working width)
+    frame_stride: int = 1  # train on every k-th frame (renders cover every frame)
+    mask_dilate_px: int = 2  # grow dynamic masks by this much before excluding their pixels
+    use_sparse_points: bool = True  # add the SfM points to the depth initialisation
+    init: InitConfig = field(default_factory=InitConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+@dataclass
+class PipelineConfig:
+    masks: str = "pred"  # pred | gt | none (plain 3DGS)
+    seed: int = 0
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    splat: SplatConfig = field(default_factory=SplatConfig)
+
+
+class PipelineError(RuntimeError):
+    """A failure the user can act on (the message says what to do)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# small IO helpers
+
+
+def _write_frames(folder: Path, images: np.ndarray, ext: str) -> None:
+    with atomic_dir(folder) as tmp:
+        for i, img in enumerate(images):
+            atomic_write_image(tmp / f"{i:05d}{ext}", img)
+
+
+def _read_images(folder: Path, n: int, ext: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    out = []
+    for i in range(n):
+        path = folder / f"{i:05d}{ext}"
+        img = cv2.imread(str(path), flags)
+        if img is None:
+            raise PipelineError(f"{path} is missing or unreadable; rerun with --force")
+        out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img)
+    return np.stack(out)
+
+
+def _resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.ndarray:
+    if a.shape[2] == width and a.shape[1] == height:
+        return a
+    return np.stack([cv2.resize(x, (width, height), interpolation=interp) for x in a])
+
+
+def _dilate(masks: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return masks
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in masks])
+
+
+def stage_config(cfg: Any) -> dict:
+    """The part of a config that a stage's fingerprint depends on (progress flags excluded)."""
+    d = to_dict(cfg)
+    if isinstance(d, dict):
+        d.pop("progress", None)
+    return d
+
+
+# ---------------------------------------------------------------------------------------------
+# the pipeline
+
+
+@dataclass
+class Pipeline:
+    scene_path: Path
+    out: Path
+    cfg: PipelineConfig
+    force: bool = False
+    quiet: bool = False
+    geometry_from: Path | None = None  # reuse tracks/cameras/depth of another OUT (same frames)
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        self.scene_path = Path(self.scene_path)
+        if self.cfg.masks not in ("pred", "gt", "none"):
+            raise PipelineError(f"masks must be pred, gt or none, got {self.cfg.masks!r}")
+        self.runner = StageRunner(self.out, force=self.force, log=self._log)
+        self.fp: dict[str, str] = {}
+
+    def _log(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, flush=True)
+
+    # -- stages ---------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_config(self.cfg, self.out / "config.yaml")
+        video = self.stage_frames()
+        if self.cfg.masks == "gt" and video.gt_masks is None:
+            raise PipelineError(
+                f"--masks gt needs ground-truth masks, but {self.scene_path} has none "
+                "(expected masks/ beside images/, or a DAVIS Annotations folder)"
+            )
+        tracks = self.stage_tracks(video)
+        cameras, points = self.stage_cameras(video)
+        depth = self.stage_depth(video, cameras)
+        masks = self.stage_masks(video, tracks, cameras, depth)
+        self.stage_splat(video, cameras, points, depth, masks)
+        self.stage_renders(cameras)
+        return self.stage_metrics(video, cameras, masks)
+
+    def stage_frames(self) -> Video:
+        scene = load_scene(self.scene_path, self.cfg.scene)
+        video = scene.video
+        if len(video) < 2:
+            raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
+        fp = fingerprint("frames", str(self.scene_path.resolve()), stage_config(self.cfg.scene), video.names)
+        self.fp["frames"] = fp
+        self._scene = scene
+
+        def run() -> dict:
+            _write_frames(self.out / "frames", video.frames, ".jpg")
+            atomic_write_json(
+                self.out / "scene.json",
+                {
+                    "source": str(self.scene_path),
+                    "names": video.names,
+                    "width": video.width,
+                    "height": video.height,
+                    "full_size": list(video.full_size) if video.full_size else [video.width, video.height],
+                    "has_gt_masks": video.gt_masks is not None,
+                    "notes": scene.notes,
+                },
+            )
+            return {"frames": len(video), "notes": scene.notes}
+
+        self.runner.run("frames", fp, [self.out / "frames", self.out / "scene.json"], run)
+        return video
+
+    def _geometry_source(self, name: str, files: list[str]) -> bool:
+        """Copy a geometry stage's outputs from ``geometry_from`` (shared cameras across runs)."""
+        if self.geometry_from is None:
+            return False
+        src = Path(self.geometry_from)
+        for f in files:
+            s, d = src / f, self.out / f
+            if not s.exists():
+                raise PipelineError(f"--geometry-from {src}: {s} is missing; run the pipeline there first")
+            if d.exists():
+                shutil.rmtree(d) if d.is_dir() else d.unlink()
+            shutil.copytree(s, d) if s.is_dir() else shutil.copy2(s, d)
+        return True
+
+    def stage_tracks(self, video: Video) -> Tracks:
+        fp = fingerprint("tracks", self.fp["frames"], stage_config(self.cfg.tracks), str(self.geometry_from))
+        self.fp["tracks"] = fp
+        path = self.out / "tracks.npz"
+
+        def run() -> dict:
+            if self._geometry_source("tracks", ["tracks.npz"]):
+                return {"copied_from": str(self.geometry_from)}
+            tr = compute_tracks(video.frames, self.cfg.tracks, progress=not self.quiet)
+            atomic_save_npz(path, xy=tr.xy, visible=tr.visible)
+            return {"tracks": int(tr.xy.shape[1])}
+
+        self.runner.run("tracks", fp, [path], run)
+        with np.load(path) as d:
+            return Tracks(xy=d["xy"], visible=d["visible"])
+
+    def stage_cameras(self, video: Video) -> tuple[Cameras, SparsePoints]:
+        use_gt = self.cfg.masks == "gt" and self.geometry_from is None
+        fp = fingerprint("cameras", self.fp["frames"], stage_config(self.cfg.cameras), use_gt, str(self.geometry_from))
+        self.fp["cameras"] = fp
+        files = [self.out / "cameras.json", self.out / "points.npz", self.out / "colmap"]
+
+        def run() -> dict:
+            if self._geometry_source("cameras", ["cameras.json", "points.npz", "colmap"]):
+                return {"copied_from": str(self.geometry_from)}
+            scene = self._scene
+            if scene.cameras is not None:
+                cams, pts = scene.cameras, scene.points
+                cams.info.setdefault("path", "colmap_model")
+            else:
+                masks = video.gt_masks if use_gt else None
+                cams, pts = estimate_cameras(video, self.cfg.cameras, masks=masks, progress=not self.quiet)
+            from recon.colmap_io import write_colmap_text
+
+            cams.save(self.out / "cameras.json")
+            atomic_save_npz(self.out / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
+            with atomic_dir(self.out / "colmap") as tmp:
+                write_colmap_text(tmp / "sparse" / "0", cams, pts)
+            return {"path": cams.info.get("path"), "points": len(pts.xyz)}
+
+        self.runner.run("cameras", fp, files, run)
+        cams = Cameras.load(self.out / "cameras.json")
+        with np.load(self.out / "points.npz") as d:
+            pts = SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
+        return cams, pts
+
+    def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
+        fp = fingerprint("depth", self.fp["cameras"], self.fp["tracks"], stage_config(self.cfg.depth))
+        self.fp["depth"] = fp
+        path = self.out / "depth.npz"
+
+        def run() -> dict:
+            if self._geometry_source("depth", ["depth.npz"]):
+                return {"copied_from": str(self.geometry_from)}
+            d = estimate_depth(video.frames, cameras, self.cfg.depth, progress=not self.quiet)
+            atomic_save_npz(path, depth=d.depth.astype(np.float32), confidence=d.confidence.astype(np.float32))
+            valid = d.depth > 0
+            return {"valid_frac": float(valid.mean()), "mean_confidence": float(d.confidence[valid].mean()) if valid.any() else 0.0}
+
+        self.runner.run("depth", fp, [path], run)
+        with np.load(path) as d:
+            return Depth(depth=d["depth"], confidence=d["confidence"])
+
+    def stage_masks(self, video: Video, tracks: Tracks, cameras: Cameras, depth: Depth) -> Masks:
+        mode = self.cfg.masks
+        seg_cfg = stage_config(self.cfg.segmentation) if mode == "pred" else None
+        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg)
+        self.fp["masks"] = fp
+        n, H, W = len(video), video.height, video.width
+        files = [self.out / "masks", self.out / "masks_coarse", self.out / "masks.npz"]
+
+        def run() -> dict:
+            if mode == "pred":
+                seg = dataclasses.replace(self.cfg.segmentation, progress=not self.quiet)
+                m = segment_video(video, tracks, cameras, depth, seg)
+            elif mode == "gt":
+                gt = video.gt_masks.astype(bool)
+                m = Masks(coarse=gt.astype(np.float32), final=gt)
+            else:
+                m = Masks(coarse=np.zeros((n, H, W), np.float32), final=np.zeros((n, H, W), bool))
+            _write_frames(self.out / "masks", m.final, ".png")
+            _write_frames(self.out / "masks_coarse", (np.clip(m.coarse, 0, 1) * 255).astype(np.uint8), ".png")
+            atomic_save_npz(self.out / "masks.npz", coarse=m.coarse.astype(np.float16), final=m.final)
+            return {"mode": mode, "dynamic_frac": float(m.final.mean())}
+
+        self.runner.run("masks", fp, files, run)
+        with np.load(self.out / "masks.npz") as d:
+            return Masks(coarse=d["coarse"].astype(np.float32), final=d["final"])
+
+    def _train_size(self, video: Video) -> tuple[int, int]:
+        w = self.cfg.splat.width or video.width
+        w = min(w, video.width)
+        h = int(round(video.height * w / video.width))
+        return w, h
+
+    def stage_splat(self, video: Video, cameras: Cameras, points: SparsePoints, depth: Depth, masks: Masks) -> None:
+        sc = self.cfg.splat
+        fp = fingerprint("splat", self.fp["masks"], stage_config(sc), self.cfg.seed)
+        self.fp["splat"] = fp
+        path = self.out / "gaussians.ply"
+        ckpt = self.out / "cache" / f"train-{fp}.pt"
+
+        def run() -> dict:
+            torch.manual_seed(self.cfg.seed)
+            W, H = self._train_size(video)
+            cams = cameras.scaled(W, H)
+            frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA)
+            dyn = _dilate(_resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0, sc.mask_dilate_px)
+            static = (~dyn).astype(np.float32)
+            dep = _resize_stack(depth.depth, W, H, cv2.INTER_NEAREST)
+            conf = _resize_stack(depth.confidence, W, H, cv2.INTER_NEAREST)
+            extra = (points.xyz, points.rgb) if sc.use_sparse_points and len(points.xyz) else None
+            params = init_from_depth(frames, dep, conf, cams.K, cams.T_cam_world, static, sc.init, seed=self.cfg.seed, extra_points=extra)
+            ids = list(range(0, len(video), max(1, sc.frame_stride)))
+            views = TrainViews(
+                images=torch.from_numpy(frames[ids]).float() / 255.0,
+                K=torch.from_numpy(cams.K[ids]).float(),
+                T_cam_world=torch.from_numpy(cams.T_cam_world[ids]).float(),
+                weights=torch.from_numpy(static[ids]),
+            )
+            tcfg = dataclasses.replace(sc.train, seed=self.cfg.seed)
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            res = train(params, views, tcfg, checkpoint=ckpt, progress=not self.quiet, desc="splat")
+            save_ply(res.params, path)
+            if tcfg.pose_refine:
+                refined = Cameras(cams.K, res.T_cam_world.double().numpy(), W, H, cams.names, {**cams.info, "pose_refined": True})
+                refined.scaled(video.width, video.height).save(self.out / "cameras_refined.json")
+            ckpt.unlink(missing_ok=True)
+            return {
+                "gaussians": int(res.params["means"].shape[0]),
+                "init_gaussians": int(params["means"].shape[0]),
+                "train_size": [W, H],
+                "train_views": len(ids),
+                "curve": res.curve,
+                "train_cpu_s": round(res.cpu_seconds, 2),
+            }
+
+        self.runner.run("splat", fp, [path], run)
+
+    def stage_renders(self, cameras: Cameras) -> None:
+        fp = fingerprint("renders", self.fp["splat"])
+        self.fp["renders"] = fp
+        folder = self.out / "renders"
+
+        def run() -> dict:
+            params = load_ply(self.out / "gaussians.ply")
+            refined = self.out / "cameras_refined.json"
+            cams = Cameras.load(refined) if refined.is_file() else cameras
+            W, H = self._train_size_from(cams)
+            cams = cams.scaled(W, H)
+            imgs = render_views(
+                params,
+                torch.from_numpy(cams.T_cam_world).float(),
+                torch.from_numpy(cams.K).float(),
+                W,
+                H,
+                background=torch.tensor(self.cfg.splat.train.background, dtype=torch.float32),
+            )
+            _write_frames(folder, (imgs.numpy() * 255 + 0.5).astype(np.uint8), ".png")
+            return {"renders": len(imgs), "size": [W, H]}
+
+        self.runner.run("renders", fp, [folder], run)
+
+    def _train_size_from(self, cams: Cameras) -> tuple[int, int]:
+        w = min(self.cfg.splat.width or cams.width, cams.width)
+        return w, int(round(cams.height * w / cams.width))
+
+    def stage_metrics(self, video: Video, cameras: Cameras, masks: Masks) -> dict:
+        """metrics.json: stage timings, training curve, camera path, quality figures."""
+        n = len(video)
+        W, H = self._train_size_from(cameras)
+        renders = _read_images(self.out / "renders", n, ".png").astype(np.float32) / 255.0
+        frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA).astype(np.float32) / 255.0
+        metrics: dict[str, Any] = {"scene": str(self.scene_path), "frames": n, "masks": self.cfg.masks}
+        metrics["stages"] = {k: {x: v[x] for x in ("wall_s", "cpu_s", "peak_rss_mb")} for k, v in self.runner.records.items()}
+        metrics["total_wall_s"] = round(sum(v["wall_s"] for v in metrics["stages"].values()), 2)
+        metrics["total_cpu_s"] = round(sum(v["cpu_s"] for v in metrics["stages"].values()), 2)
+        metrics["peak_rss_mb"] = max(v["peak_rss_mb"] for v in metrics["stages"].values())
+        splat = self.runner.records.get("splat", {}).get("info", {})
+        metrics["training_curve"] = splat.get("curve", [])
+        metrics["gaussians"] = splat.get("gaussians")
+        metrics["cameras"] = {k: cameras.info.get(k) for k in ("path", "reason", "checks", "f_over_w", "registered") if k in cameras.info}
+        # photometric agreement with the input on static pixels (GT-static when known)
+        static_src = video.gt_masks if video.gt_masks is not None else masks.final
+        static = ~(_resize_stack(static_src.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
+        t_r, t_f, t_m = (torch.from_numpy(x) for x in (renders, frames, static))
+        metrics["psnr_static_vs_input"] = round(float(np.nanmean([psnr(r, f, m) for r, f, m in zip(t_r, t_f, t_m)])), 3)
+        metrics["static_pixels"] = "gt" if video.gt_masks is not None else "predicted"
+        if video.gt_masks is not None and self.cfg.masks == "pred":
+            gt_full = video.masks_for_scoring
+            size = (gt_full.shape[2], gt_full.shape[1])
+            pred_full = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks.final])
+            coarse_full = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_LINEAR) for c in masks.coarse])
+            metrics["mask_metrics"] = {
+                "refined": mask_metrics(pred_full, gt_full),
+                "coarse": mask_metrics(coarse_full > self.cfg.segmentation.threshold, gt_full),
+            }
+        atomic_write_json(self.out / "metrics.json", metrics)
+        return metrics
+
+
+def run_pipeline(scene: str | Path, out: str | Path, cfg: PipelineConfig, **kw) -> dict:
+    return Pipeline(Path(scene), Path(out), cfg, **kw).run()
+
+
+def static_truth_metrics(out: Path, static_frames: np.ndarray) -> dict:
+    """PSNR/SSIM of OUT's renders against the true static-only views (known for synthetic scenes)."""
+    scene = read_json(out / "scene.json")
+    n = len(scene["names"])
+    renders = _read_images(out / "renders", n, ".png")
+    H, W = renders.shape[1:3]
+    truth = _resize_stack(static_frames, W, H, cv2.INTER_AREA)
+    r = torch.from_numpy(renders).float() / 255.0
+    t = torch.from_numpy(truth).float() / 255.0
+    return {
+        "static_psnr_vs_truth": round(float(np.mean([psnr(a, b) for a, b in zip(r, t)])), 3),
+        "static_ssim_vs_truth": round(float(np.mean([float(ssim(a, b)) for a, b in zip(r, t)])), 4),
+    }
