@@ -32,6 +32,8 @@ How it is fast without custom kernels:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -53,6 +55,7 @@ class RasterSettings:
     transmittance_min: float = 1e-4  # compositing stops before T would fall below this
     chunk_cells: int = 1 << 18  # cells (entries x pixels) per dense block
     exact_tile_test: bool = True  # drop tiles that the ellipse's bounding box touches but it misses
+    parallel_blocks: bool = True  # CPU: spread blocks over torch.get_num_threads() worker threads
 
 
 @dataclass
@@ -352,6 +355,31 @@ def _block_weights(t: Tensor, inv_one_m: Tensor) -> Tensor:
     return (inv_one_m - 1.0).mul_(t)
 
 
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _for_each_block(
+    fn: Callable[[int], None], count: int, device: torch.device, s: RasterSettings
+) -> None:
+    """Run fn(0 .. count-1). On the CPU with several intra-op threads, blocks are handed out to
+    that many worker threads, each running its ops single-threaded: blocks are independent, and
+    unlike intra-op parallelism this never waits at a barrier for a descheduled thread, so it keeps
+    its speed on a busy machine. Blocks are ordered largest first, which balances the load."""
+    global _POOL
+    threads = torch.get_num_threads()
+    if not s.parallel_blocks or device.type != "cpu" or threads < 2 or count < 2:
+        for i in range(count):
+            fn(i)
+        return
+    if _POOL is None or _POOL._max_workers != threads:
+        _POOL = ThreadPoolExecutor(threads, thread_name_prefix="splat-block")
+    torch.set_num_threads(1)
+    try:
+        list(_POOL.map(fn, range(count)))
+    finally:
+        torch.set_num_threads(threads)
+
+
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(
@@ -366,9 +394,11 @@ class _Composite(torch.autograd.Function):
             plan, means2d, conics, opacities, staticness, colors, depths, s
         )
         out = torch.zeros(plan.num_tiles_x * plan.num_tiles_y, nf, p, dtype=dt, device=dev)
-        saved = []
         keep = any(ctx.needs_input_grad[:6])
-        for tiles, off, L in plan.chunks:
+        saved: list = [None] * len(plan.chunks)
+
+        def block(i: int) -> None:
+            tiles, off, L = plan.chunks[i]
             tc = tiles.numel()
             sl = slice(off, off + tc * L)
             alpha_u = _block_alpha(k[sl], basis_t, tc, L, s)
@@ -376,7 +406,9 @@ class _Composite(torch.autograd.Function):
             w = _block_weights(t, one_m.reciprocal_())
             out[tiles] = torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w)  # [Tc, C + 2, P]
             if keep:
-                saved.append((alpha_u, t))
+                saved[i] = (alpha_u, t)
+
+        _for_each_block(block, len(plan.chunks), dev, s)
         ctx.save_for_backward(opacities, conics)
         ctx.slots = (k, mux, muy, stat, feat)
         ctx.blocks = saved
@@ -413,7 +445,9 @@ class _Composite(torch.autograd.Function):
         basis_t = _lane_basis(s, dt, dev).T.contiguous()  # [6, P]
         # per-slot gradients: d k (6), d staticness (1), d features (C + 2), stored transposed
         grad = torch.empty(7 + nf, k.shape[0], dtype=dt, device=dev)
-        for (tiles, off, L), (alpha_u, t) in zip(plan.chunks, ctx.blocks):
+
+        def block(i: int) -> None:
+            (tiles, off, L), (alpha_u, t) = plan.chunks[i], ctx.blocks[i]
             tc = tiles.numel()
             sl = slice(off, off + tc * L)
             st = stat[sl].view(tc, L, 1)
@@ -438,6 +472,8 @@ class _Composite(torch.autograd.Function):
                 .reshape(6, -1)
             )
             grad[7:, sl] = torch.bmm(G, w.transpose(1, 2)).transpose(0, 1).reshape(nf, -1)
+
+        _for_each_block(block, len(plan.chunks), dev, s)
         g_idx = plan.pad_gauss
         gc = torch.where(g_idx == ctx.n, torch.zeros_like(g_idx), g_idx)
         a, b, c = conics[gc].unbind(-1)

@@ -45,3 +45,15 @@ def test_write_mask_png(tmp_path):
     atomic_write_image(tmp_path / "m.png", mask)
     back = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
     assert back.shape == (4, 5) and back[1, 2] == 255 and back.sum() == 255
+
+
+def test_outputs_get_normal_permissions(tmp_path):
+    import os
+
+    atomic_write_json(tmp_path / "p.json", {})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "p.json").stat().st_mode & 0o777 == 0o666 & ~mask
+    with atomic_dir(tmp_path / "d") as tmp:
+        (tmp / "x").write_text("1")
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~mask
