@@ -4,6 +4,7 @@
     python apps/benchmark.py cameras --davis-root ROOT [--sequences a,b] --out DIR
     python apps/benchmark.py masks   --davis-root ROOT [--sequences a,b] --out DIR
     python apps/benchmark.py recon   --davis-root ROOT [--split das3r|all] [--preset fast|default] --out DIR
+    python apps/benchmark.py viewer  --out DIR [--sizes 200000,12000] [--no-browser]
 
 Each writes DIR/results.json and DIR/report.md.
 """
@@ -32,6 +33,10 @@ SUBCOMMANDS = {
     "recon": (
         "stillsplat.benchmark",
         "static-scene PSNR/SSIM with predicted vs ground-truth masks",
+    ),
+    "viewer": (
+        "stillsplat.viewer.benchmark",
+        "viewer time to first frame and frame time in headless Chromium",
     ),
 }
 
