@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             times = browser.screenshot(viewer, args.screenshot, width=width, height=height, timeout_s=args.timeout)
             print(
                 f"wrote {args.screenshot}: {len(scene.splats):,} Gaussians shown; viewer ready after "
-                f"{ready_s:.1f} s, first frame after {ready_s + times['first_frame_s']:.1f} s (wall clock)"
+                f"{ready_s:.1f} s, settled frame after {ready_s + times['frame_s']:.1f} s (wall clock)"
             )
             return 0
         print(f"viewer at {viewer.url} (Ctrl+C to stop)")

@@ -284,7 +284,7 @@ class Viewer:
             forward = np.cross(sc.up, [1.0, 0.0, 0.0])  # +z when up is -y
             norm = np.linalg.norm(forward)
             forward = forward / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
-            cam.position = tuple(sc.center - 2.5 * sc.radius * forward)
+            cam.position = tuple(sc.center - 1.8 * sc.radius * forward)
             cam.look_at = tuple(sc.center)
         cam.up = tuple(sc.up)
 
@@ -334,7 +334,7 @@ class Viewer:
                 hint="fewer keeps a slow browser responsive (a random subset)",
             )
             self.show_points = gui.add_checkbox("SfM points", False, disabled=self.points is None)
-            self.show_frustums = gui.add_checkbox("Camera frustums", True, disabled=sc.cameras is None)
+            self.show_frustums = gui.add_checkbox("Camera frustums", sc.cameras is not None, disabled=sc.cameras is None)
         self._add_splats(len(s))
         modes = available_image_modes(sc)
         n = len(sc.cameras) if sc.cameras is not None else 1

@@ -62,25 +62,12 @@ def descendants_cpu_s() -> float | None:
     return float(sum(cpu[pid] for pid in found))
 
 
-PANEL_WIDTH = 420  # viser's control panel on the right of the page, excluded from coverage
 FPS_JS = """(ms) => new Promise((resolve) => {
     let n = 0; const t0 = performance.now();
     const tick = () => { n += 1; if (performance.now() - t0 < ms) requestAnimationFrame(tick);
                          else resolve(1000 * n / (performance.now() - t0)); };
     requestAnimationFrame(tick);
 })"""
-
-
-def page_coverage(page: Any, timeout_s: float) -> float:
-    """Share of the canvas left of the panel that is not background white, from a screenshot."""
-    import cv2
-
-    png = page.screenshot(type="png", timeout=timeout_s * 1000.0)
-    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    h, w = img.shape[:2]
-    region = img[:, : max(1, w - PANEL_WIDTH)].copy()
-    region[h - 90 :, :90] = 255  # the axes gizmo
-    return float((region.min(axis=2) < 235).mean())
 
 
 def measure(ply: Path, timeout_s: float, use_browser: bool) -> dict[str, Any]:
@@ -100,12 +87,12 @@ def measure(ply: Path, timeout_s: float, use_browser: bool) -> dict[str, Any]:
                 client = browser.wait_for_client(viewer.server, timeout_s=timeout_s)
                 row["connected_wall_s"] = time.monotonic() - w0
                 deadline = time.monotonic() + timeout_s
-                while page_coverage(page, timeout_s) < 0.02:
+                while (cov := browser.page_coverage(page, timeout_s=timeout_s)[0]) < 0.02:
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"{ply}: no frame with splats within {timeout_s:.0f} s")
                     time.sleep(0.25)
                 row["first_frame_wall_s"] = time.monotonic() - w0
-                row["first_frame_coverage"] = page_coverage(page, timeout_s)
+                row["first_frame_coverage"] = cov
                 client.camera.position = client.camera.position + 0.05 * scene.radius * np.array([1.0, 0.0, 0.0])
                 row["fps_after_move"] = float(page.evaluate(FPS_JS, 5000))
                 cpu_after = descendants_cpu_s()

@@ -131,6 +131,37 @@ def wait_for_render(
     raise TimeoutError(f"the browser did not render the expected frame within {timeout_s:.0f} s ({got})")
 
 
+PANEL_WIDTH = 420  # viser's control panel on the right of the page, left out of page coverage
+
+
+def page_coverage(page: Any, *, timeout_s: float = 60.0) -> tuple[float, np.ndarray]:
+    """Share of the page left of the panel that is not background white, and the screenshot
+    [H, W, 3] (BGR) it was measured on. Unlike ``client.get_render``, this sees what the page
+    shows even while a large scene is still being sorted."""
+    import cv2
+
+    png = page.screenshot(type="png", timeout=timeout_s * 1000.0)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    h, w = img.shape[:2]
+    region = img[:, : max(1, w - PANEL_WIDTH)].copy()
+    region[max(0, h - 90) :, :90] = 255  # the axes gizmo
+    return float((region.min(axis=2) < 235).mean()), img
+
+
+def wait_for_page_frame(page: Any, *, min_coverage: float = 0.02, timeout_s: float = 180.0) -> float:
+    """Wait until the page shows a drawn scene that has settled: coverage >= ``min_coverage`` and
+    two screenshots 0.5 s apart nearly equal. Returns the coverage; TimeoutError otherwise."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        cov, img = page_coverage(page, timeout_s=timeout_s)
+        if cov >= min_coverage and last is not None and np.abs(img.astype(np.int16) - last).mean() < 1.0:
+            return cov
+        last = img.astype(np.int16) if cov >= min_coverage else None
+        time.sleep(0.5)
+    raise TimeoutError(f"the page did not show a settled frame within {timeout_s:.0f} s")
+
+
 def screenshot(
     viewer: Any,
     path: str,
@@ -140,22 +171,20 @@ def screenshot(
     min_coverage: float = 0.02,
     timeout_s: float = 180.0,
 ) -> dict[str, float]:
-    """Open ``viewer`` in headless Chromium, wait until splats are drawn, save a PNG of the page.
+    """Open ``viewer`` in headless Chromium, wait until the drawn scene settles, save a PNG of the page.
 
-    Returns wall-clock seconds: ``connect_s`` (page connected) and ``first_frame_s`` (first
-    render covering ``min_coverage`` of the frame), both from the call.
+    Returns wall-clock seconds from the call: ``connect_s`` (page connected) and ``frame_s``
+    (settled frame covering ``min_coverage`` of the page left of the panel).
     """
     from stillsplat.io import atomic_path
 
     t0 = time.monotonic()
     with headless_page(viewer.url, width=width, height=height, timeout_s=timeout_s) as page:
-        client = wait_for_client(viewer.server, timeout_s=timeout_s)
-        connect_s = time.monotonic() - t0
-        wait_for_render(client, min_coverage=min_coverage, timeout_s=timeout_s)
-        first_frame_s = time.monotonic() - t0
         page.add_style_tag(content=HIDE_NOTICES_CSS)
-        # one more full render, so the page shows the settled frame rather than a fade-in
-        client.get_render(240, 320, transport_format="png", timeout=timeout_s)
+        wait_for_client(viewer.server, timeout_s=timeout_s)
+        connect_s = time.monotonic() - t0
+        wait_for_page_frame(page, min_coverage=min_coverage, timeout_s=timeout_s)
+        frame_s = time.monotonic() - t0
         with atomic_path(path) as tmp:
             page.screenshot(path=str(tmp), type="png", timeout=timeout_s * 1000.0)
-    return {"connect_s": connect_s, "first_frame_s": first_frame_s}
+    return {"connect_s": connect_s, "frame_s": frame_s}
