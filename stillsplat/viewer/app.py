@@ -149,8 +149,9 @@ def _wxyz(R: np.ndarray) -> np.ndarray:
 class Viewer:
     """A running viser server showing ``scene``; ``stop()`` shuts it down.
 
-    The panel's controls are attributes (``show_dynamic``, ``show_static``, ``show_points``,
-    ``show_frustums``, ``image_mode``, ``frame``, ``follow``) so scripts can drive them too.
+    The panel's controls are attributes (``show_dynamic``, ``show_static``, ``num_shown``,
+    ``show_points``, ``show_frustums``, ``image_mode``, ``frame``, ``follow``) so scripts can drive
+    them too.
     """
 
     def __init__(self, scene: ViewerScene, config: ViewerConfig | None = None) -> None:
@@ -160,23 +161,29 @@ class Viewer:
         self.config = config or ViewerConfig()
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=self.config.verbose)
         self._lock = threading.Lock()
-        self.server.scene.set_up_direction(tuple(float(v) for v in scene.up))
         self._order = np.random.default_rng(self.config.seed).permutation(len(scene.splats))
-        self._add_points()
+        self.static_splats: Any = None
+        self.dynamic_splats: Any = None
         self._frustums: dict[int, Any] = {}
         self._selected: Any = None
         self._selected_index = 0
         self._through: int | None = None  # camera the view looks through: its frustum is hidden
-        self._build_gui()
-        self._add_cameras()
-        self._set_initial_camera()
+        try:
+            self.server.scene.set_up_direction(tuple(float(v) for v in scene.up))
+            self._add_points()
+            self._build_gui()
+            self._add_cameras()
+            self._set_initial_camera()
+        except BaseException:
+            self.server.stop()
+            raise
 
     # -- scene ---------------------------------------------------------------------------------
 
     def _add_splats(self, shown: int) -> None:
         """(Re)create the splat nodes from the first ``shown`` Gaussians of a fixed random order."""
         s = self.scene.splats
-        for handle in (getattr(self, "static_splats", None), getattr(self, "dynamic_splats", None)):
+        for handle in (self.static_splats, self.dynamic_splats):
             if handle is not None:
                 handle.remove()
         self.static_splats = self.dynamic_splats = None
@@ -350,15 +357,8 @@ class Viewer:
             with gui.add_folder("metrics.json"):
                 self.metrics = gui.add_markdown(metrics_markdown(sc.metrics))
 
-        @self.show_static.on_update
-        def _(_: Any) -> None:
-            if self.static_splats is not None:
-                self.static_splats.visible = self.show_static.value
-
-        @self.show_dynamic.on_update
-        def _(_: Any) -> None:
-            if self.dynamic_splats is not None:
-                self.dynamic_splats.visible = self.show_dynamic.value
+        for box, node in ((self.show_static, "static_splats"), (self.show_dynamic, "dynamic_splats"), (self.show_points, "points")):
+            self._bind_visibility(box, node)
 
         @self.num_shown.on_update
         def _(_: Any) -> None:
@@ -366,11 +366,6 @@ class Viewer:
             if shown != self.shown:
                 self._add_splats(shown)
                 self.info.content = summary_markdown(sc, shown)
-
-        @self.show_points.on_update
-        def _(_: Any) -> None:
-            if self.points is not None:
-                self.points.visible = self.show_points.value
 
         @self.show_frustums.on_update
         def _(_: Any) -> None:
@@ -394,6 +389,15 @@ class Viewer:
         @self.go.on_click
         def _(event: Any) -> None:
             self.go_to_camera(min(int(self.frame.value), n - 1), event.client)
+
+    def _bind_visibility(self, box: Any, node: str) -> None:
+        """Checkbox ``box`` shows/hides the scene node held in attribute ``node`` (may be None)."""
+
+        @box.on_update
+        def _(_: Any) -> None:
+            handle = getattr(self, node)
+            if handle is not None:
+                handle.visible = box.value
 
     # -- lifetime ------------------------------------------------------------------------------
 

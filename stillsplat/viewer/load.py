@@ -97,6 +97,9 @@ class ViewerScene:
 
 
 def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """[N] bool: row i of ``a`` [N, ...] is all finite."""
+    if a.size == 0:
+        return np.ones(len(a), bool)
     return np.isfinite(a.reshape(len(a), -1)).all(axis=1)
 
 
@@ -284,6 +287,9 @@ def _load_thumbnails(
         if not folder.is_dir():
             continue
         files = _indexed_files(root, folder, IMAGE_EXTS if kind in IMAGE_KINDS else (".png",))
+        extra = sum(i >= n for i in files)
+        if extra:
+            notes.append(f"{folder_name}/ has {extra} images beyond the {n} cameras: not shown")
         files = {i: f for i, f in files.items() if i < n}
         if not files:
             notes.append(f"{folder_name}/ holds no frame-indexed images (00000.png ...)")
@@ -319,6 +325,8 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
         raise ViewerInputError(f"{path} does not exist: pass an output folder of apps/reconstruct.py or a .ply file")
 
     params, has_staticness = _load_gaussians(ply_path)
+    if len(params["means"]) == 0:
+        raise ViewerInputError(f"{ply_path} holds no Gaussians; rerun the splatting stage")
     if not has_staticness:
         notes.append("the PLY has no staticness: every Gaussian is shown as static")
 

@@ -165,6 +165,10 @@ def test_partial_frames_are_matched_by_index(out_copy):
     masks = scene.thumbnails["mask"]
     assert masks[2] is None and all(m is not None for i, m in enumerate(masks) if i != 2)
     assert any("masks/ has 3 of 4 frames" in n for n in scene.notes)
+    (out_copy / "renders" / "00000.png").rename(out_copy / "renders" / "00009.png")
+    scene = load_scene(out_copy, QUIET)
+    assert scene.thumbnails["render"][0] is None
+    assert any("renders/ has 1 images beyond the 4 cameras" in n for n in scene.notes)
 
 
 @pytest.mark.parametrize(
@@ -187,6 +191,12 @@ def test_malformed_out_names_the_file(out_copy, setup, match):
     setup(out_copy)
     with pytest.raises(ViewerInputError, match=match):
         load_scene(out_copy, QUIET)
+
+
+def test_empty_ply_is_an_error(tmp_path):
+    save_ply(new_params(torch.zeros(0, 3), torch.zeros(0, 3), torch.ones(0, 3)), tmp_path / "empty.ply")
+    with pytest.raises(ViewerInputError, match=r"empty\.ply holds no Gaussians"):
+        load_scene(tmp_path / "empty.ply", QUIET)
 
 
 def test_bad_paths(tmp_path):
