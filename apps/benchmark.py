@@ -36,7 +36,7 @@ SUBCOMMANDS = {
     ),
     "viewer": (
         "stillsplat.viewer.benchmark",
-        "viewer time to first frame and frame time in headless Chromium",
+        "viewer time to first frame and frame rate in headless Chromium",
     ),
 }
 

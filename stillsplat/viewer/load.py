@@ -360,8 +360,8 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
                 raise ViewerInputError(str(e)) from e
             if not isinstance(metrics, dict):
                 raise ViewerInputError(f"{met_path} must hold a JSON object, got {type(metrics).__name__}")
-            if isinstance(metrics.get("scene"), str) and metrics["scene"]:
-                name = metrics["scene"]
+            if isinstance(metrics.get("scene"), str) and Path(metrics["scene"]).name:
+                name = Path(metrics["scene"]).name  # the pipeline records the scene's path
 
     means = params["means"].detach().cpu().numpy()
     _, radius = scene_extent(means[_finite_rows(means)])

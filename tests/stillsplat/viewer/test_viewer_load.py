@@ -159,6 +159,11 @@ def test_optional_parts_may_be_absent(out_copy):
     assert any("renders/ is not shown" in n for n in scene.notes)
 
 
+def test_scene_name_is_the_last_part_of_the_recorded_scene(out_copy):
+    (out_copy / "metrics.json").write_text(json.dumps({"scene": "data/JPEGImages/480p/dog/", "frames": 4}))
+    assert load_scene(out_copy, QUIET).name == "dog"
+
+
 def test_partial_frames_are_matched_by_index(out_copy):
     (out_copy / "masks" / "00002.png").unlink()
     scene = load_scene(out_copy, QUIET)
