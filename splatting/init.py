@@ -52,17 +52,26 @@ def init_from_depth(
     if frames.shape[:3] != (V, H, W) or confidence.shape != (V, H, W):
         raise ValueError(f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree")
     rng = np.random.default_rng(seed)
-    pts, cols = [], []
     s = max(1, cfg.stride)
+    samples = []  # (frame, vs, us, confident)
     for v in range(V):
         # a per-frame offset of the sampling grid avoids stacking samples on the same rays
         oy, ox = (v * 7) % s, (v * 3) % s
         vs, us = np.mgrid[oy:H:s, ox:W:s]
         vs, us = vs.ravel(), us.ravel()
-        ok = (depth[v, vs, us] > 0) & (confidence[v, vs, us] >= cfg.min_confidence)
+        ok = depth[v, vs, us] > 0
         if static_weight is not None:
             ok &= static_weight[v, vs, us] >= cfg.static_threshold
         vs, us = vs[ok], us[ok]
+        samples.append((v, vs, us, confidence[v, vs, us] >= cfg.min_confidence))
+    # Confident pixels only, unless they are too few to seed the model (e.g. a camera that only
+    # rotates has a far-shell depth with confidence 0): then every pixel with a depth.
+    n_conf = sum(int(c.sum()) for *_, c in samples)
+    use_all = n_conf < min(cfg.max_points, sum(len(c) for *_, c in samples)) // 4
+    pts, cols = [], []
+    for v, vs, us, conf in samples:
+        if not use_all:
+            vs, us = vs[conf], us[conf]
         if len(vs) == 0:
             continue
         pts.append(backproject(depth[v], K[v], T_cam_world[v], us, vs))
