@@ -19,7 +19,8 @@ class InitConfig:
     static_threshold: float = 0.5  # pixels with static weight below this are not used
     opacity: float = 0.1
     staticness: float = 0.99
-    scale_neighbours: int = 3  # initial scale = RMS distance to this many nearest points
+    scale_neighbours: int = 3  # initial scale = scale_factor x RMS distance to this many nearest points
+    scale_factor: float = 1.0
     sh_degree: int = 3
 
 
@@ -53,25 +54,41 @@ def init_from_depth(
         raise ValueError(f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree")
     rng = np.random.default_rng(seed)
     s = max(1, cfg.stride)
-    samples = []  # (frame, vs, us, confident)
-    for v in range(V):
-        # a per-frame offset of the sampling grid avoids stacking samples on the same rays
-        oy, ox = (v * 7) % s, (v * 3) % s
-        vs, us = np.mgrid[oy:H:s, ox:W:s]
-        vs, us = vs.ravel(), us.ravel()
-        ok = depth[v, vs, us] > 0
-        if static_weight is not None:
-            ok &= static_weight[v, vs, us] >= cfg.static_threshold
-        vs, us = vs[ok], us[ok]
-        samples.append((v, vs, us, confidence[v, vs, us] >= cfg.min_confidence))
+    usable = depth > 0
+    if static_weight is not None:
+        usable &= static_weight >= cfg.static_threshold
     # Confident pixels only, unless they are too few to seed the model (e.g. a camera that only
     # rotates has a far-shell depth with confidence 0): then every pixel with a depth.
-    n_conf = sum(int(c.sum()) for *_, c in samples)
-    use_all = n_conf < min(cfg.max_points, sum(len(c) for *_, c in samples)) // 4
+    confident = usable & (confidence >= cfg.min_confidence)
+    if confident[:, ::s, ::s].sum() < min(cfg.max_points, usable[:, ::s, ::s].sum()) // 4:
+        confident = usable
     pts, cols = [], []
-    for v, vs, us, conf in samples:
-        if not use_all:
-            vs, us = vs[conf], us[conf]
+    gh, gw = (H + s - 1) // s, (W + s - 1) // s
+    for v in range(V):
+        # Coverage sampling: a frame adds points only in the stride cells that the points taken
+        # so far do not already cover (consistent with this frame's depth), so overlapping views
+        # do not stack layers of Gaussians on the same surface.
+        covered = np.zeros((gh, gw), bool)
+        if pts:
+            P = np.concatenate(pts)
+            pc = P @ T_cam_world[v][:3, :3].T + T_cam_world[v][:3, 3]
+            z = pc[:, 2]
+            front = z > 1e-6
+            pc = pc[front]
+            xn, yn = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
+            u = np.floor(xn * K[v][0, 0] + K[v][0, 2]).astype(np.int64)
+            w = np.floor(yn * K[v][1, 1] + K[v][1, 2]).astype(np.int64)
+            inside = (u >= 0) & (u < W) & (w >= 0) & (w < H)
+            u, w, pc, xn, yn = u[inside], w[inside], pc[inside], xn[inside], yn[inside]
+            # compare distances along the ray (robust to depth maps of differently oriented views)
+            ray = np.sqrt(1 + xn * xn + yn * yn)
+            d = depth[v, w, u] * ray
+            seen = (d > 0) & (np.abs(np.linalg.norm(pc, axis=1) - d) < 0.1 * d)
+            covered[w[seen] // s, u[seen] // s] = True
+        vs, us = np.mgrid[0:H:s, 0:W:s]
+        vs, us = vs.ravel(), us.ravel()
+        keep = confident[v, vs, us] & ~covered[vs // s, us // s]
+        vs, us = vs[keep], us[keep]
         if len(vs) == 0:
             continue
         pts.append(backproject(depth[v], K[v], T_cam_world[v], us, vs))
@@ -90,7 +107,7 @@ def init_from_depth(
     if k > 1:
         dist, _ = cKDTree(xyz).query(xyz, k=k)
         d = np.sqrt((dist[:, 1:] ** 2).mean(axis=1))
-        d = np.clip(d, np.percentile(d, 1) + 1e-9, np.percentile(d, 99))
+        d = np.clip(d, np.percentile(d, 1) + 1e-9, np.percentile(d, 99)) * cfg.scale_factor
     else:
         d = np.full(len(xyz), 0.01)
     means = torch.from_numpy(xyz.astype(np.float32))
