@@ -122,9 +122,9 @@ def procedural(rng: np.random.Generator, kind: str, size: int = MAX_SIDE) -> np.
     """A random procedural texture of the given kind (one of PROCEDURAL). [size, size, 3] float32"""
     s = size
     if kind == "noise":
-        t = _fractal(rng, s, 6, int(rng.integers(2, 9)), float(rng.uniform(0.4, 0.7)))
+        t = _fractal(rng, s, 7, int(rng.integers(2, 9)), float(rng.uniform(0.5, 0.85)))
         return _palette(rng, t)
-    detail = _fractal(rng, s, 5, 8, 0.55)
+    detail = _fractal(rng, s, 6, 8, float(rng.uniform(0.5, 0.8)))
     yy, xx = np.mgrid[0:s, 0:s].astype(np.float32)
     if kind == "checker":
         n = int(rng.integers(2, 12))

@@ -103,9 +103,9 @@ class World:
 
 
 def _material(rng: np.random.Generator, pixel_size: float, photo_prob: float) -> Material:
-    """A random material whose texels look 0.5-4 pixels big where one pixel covers ``pixel_size``."""
+    """A random material whose texels look 0.3-1.5 pixels big where one pixel covers ``pixel_size``."""
     tex = random_texture(rng, photo_prob)
-    texel = pixel_size * _log_uniform(rng, 0.5, 4.0)
+    texel = pixel_size * _log_uniform(rng, 0.3, 1.5)
     tint = rng.uniform(0.85, 1.15, 3).astype(np.float32)
     return Material(tex, texel, tint, (float(rng.uniform(0, 500)), float(rng.uniform(0, 500))))
 
