@@ -226,7 +226,7 @@ def compute_tracks(
     if cfg.window < 1:
         raise ValueError(f"TrackConfig.window must be >= 1, got {cfg.window}")
     n, h, w = frames.shape[:3]
-    nx, ny = cfg.grid
+    nx, ny = min(cfg.grid[0], w), min(cfg.grid[1], h)  # at most one query per pixel
     grid = grid_points(w, h, nx, ny)
     gray = [_gray(f) for f in frames]
     dis = make_dis(cfg.flow)
