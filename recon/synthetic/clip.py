@@ -48,7 +48,7 @@ class SyntheticConfig:
     noise_max: float = 0.02  # sensor noise standard deviation (of 1.0)
     blur_range: tuple[float, float] = (0.3, 0.8)  # lens blur sigma, pixels
     motion_blur_prob: float = 0.1
-    motion_blur_samples: int = 4
+    motion_blur_samples: int = 3
     jpeg_prob: float = 0.4
     jpeg_quality: tuple[int, int] = (70, 95)
     shadow_prob: float = 0.5  # soft shadows of grounded objects on the floor (not in the masks)
@@ -132,7 +132,7 @@ def _shade(
     flat_idx, flat_depth = index.ravel(), depth.ravel()
     flat_dirs = dirs.reshape(3, -1)
     faces = np.full(flat_idx.shape, -1, np.int8)
-    order = np.argsort(flat_idx, kind="stable")
+    order = np.argsort(flat_idx.astype(np.int16), kind="stable")  # radix sort of small ints
     counts = np.bincount(flat_idx + 1, minlength=len(prims) + 1)
     starts = np.concatenate([[0], np.cumsum(counts)])
     lx, ly, lz = (float(v) for v in light)
@@ -148,7 +148,7 @@ def _shade(
         cos = np.abs(nx * d[0] + ny * d[1] + nz * d[2]) / np.sqrt(
             d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
         )
-        footprint = z / (f * np.sqrt(np.maximum(cos, 0.05)))  # world size of a pixel on the surface
+        log_footprint = np.log2(z / (f * np.sqrt(np.maximum(cos, 0.05))))  # pixel size on the surface
         light_term = ambient + (1 - ambient) * np.maximum(nx * lx + ny * ly + nz * lz, 0)
         for m, mat in enumerate(prim.materials):
             if len(prim.materials) == 1:
@@ -158,11 +158,14 @@ def _shade(
                 if len(part) == 0:
                     continue
                 rows = sel[part]
-            lod = np.log2(np.maximum(footprint[part] / mat.texel, 1.0))
-            u = s.uv[0][part] / mat.texel + mat.offset[0]
-            v = s.uv[1][part] / mat.texel + mat.offset[1]
+            lod = log_footprint[part] - float(np.log2(mat.texel))  # clipped at 0 by sample()
+            inv = 1.0 / mat.texel
+            u = s.uv[0][part] * inv + mat.offset[0]
+            v = s.uv[1][part] * inv + mat.offset[1]
             rgb = sample(mat.texture, u, v, lod)
-            out[rows] = rgb * (mat.tint * light_term[part, None])
+            rgb *= light_term[part, None]
+            rgb *= mat.tint
+            out[rows] = rgb
     return faces
 
 
@@ -342,6 +345,7 @@ def make_clip(
     info = {
         "seed": seed,
         "source": "synthetic",
+        "motion": world.info["camera"]["motion"],
         **world.info,
         "effects": fx,
         "config": dataclasses.asdict(cfg),

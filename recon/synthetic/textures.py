@@ -220,7 +220,7 @@ def _remap(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def sample(tex: Texture, u: np.ndarray, v: np.ndarray, lod: np.ndarray) -> np.ndarray:
     """Trilinear, mirror-repeated lookup at texel coordinates u, v [M] and mip level lod [M].
 
-    Returns [M, 3] float32.
+    Levels below 0 are clipped to 0. Returns [M, 3] float32.
     """
     h, w = tex.shape
     u = _mirror(u, float(w))
@@ -228,17 +228,14 @@ def sample(tex: Texture, u: np.ndarray, v: np.ndarray, lod: np.ndarray) -> np.nd
     top = tex.num_levels - 1
     if top == 0:
         return _remap(tex.atlas, u + (tex.offsets[0, 0] - 0.5), v + (tex.offsets[0, 1] - 0.5))
-    lod = np.clip(lod, 0, top)
-    base = np.minimum(lod.astype(np.int32), top - 1)
+    lod = np.clip(lod, 0, top - 1e-3)
+    base = lod.astype(np.int32)
     frac = (lod - base).astype(np.float32)[:, None]
-    lo = _remap(
-        tex.atlas,
-        u * tex.scales[base, 0] + (tex.offsets[base, 0] - 0.5),
-        v * tex.scales[base, 1] + (tex.offsets[base, 1] - 0.5),
-    )
-    hi = _remap(
-        tex.atlas,
-        u * tex.scales[base + 1, 0] + (tex.offsets[base + 1, 0] - 0.5),
-        v * tex.scales[base + 1, 1] + (tex.offsets[base + 1, 1] - 0.5),
-    )
-    return lo + (hi - lo) * frac
+    params = np.concatenate([tex.scales, tex.offsets - 0.5], axis=1)  # [L, 4]
+    lo, hi = params[base], params[base + 1]
+    a = _remap(tex.atlas, u * lo[:, 0] + lo[:, 2], v * lo[:, 1] + lo[:, 3])
+    b = _remap(tex.atlas, u * hi[:, 0] + hi[:, 2], v * hi[:, 1] + hi[:, 3])
+    b -= a
+    b *= frac
+    b += a
+    return b

@@ -207,3 +207,15 @@ def test_texture_lookup():
     tex = _make_texture(np.ascontiguousarray(ramp), "ramp")
     a = sample(tex, np.array([10.5, 10.5 + 128.0]), np.array([5.0, 5.0]), np.zeros(2))
     assert np.allclose(a[0], a[1], atol=1e-5)  # mirrored repetition has period 2 * width
+
+
+def test_error_helpers_on_ground_truth():
+    from recon.synthetic.evaluate import synthetic_depth_errors, synthetic_track_errors
+    from recon.types import Depth, Tracks
+
+    clip = make_clip(10, **SMALL)
+    exact = Tracks(clip.tracks.xy, clip.tracks.visible.copy())
+    m = synthetic_track_errors(clip, exact)
+    assert m["epe_median"] < 1e-3 and m["coverage"] == 1.0
+    d = synthetic_depth_errors(clip, Depth(clip.depth * 2.0, np.ones_like(clip.depth)))
+    assert d["abs_rel"] < 1e-6 and d["confident_fraction"] == 1.0
