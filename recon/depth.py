@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from recon.tracks import FlowConfig, compose_flow, compute_flow, make_dis
+from recon.tracks import FlowConfig, check_frames, compose_flow, compute_flow, make_dis
 from recon.types import Cameras, Depth
 
 
@@ -51,18 +51,7 @@ class DepthConfig:
 
 
 def _check_inputs(frames: np.ndarray, cameras: Cameras, masks: np.ndarray | None) -> None:
-    if (
-        not isinstance(frames, np.ndarray)
-        or frames.ndim != 4
-        or frames.shape[-1] != 3
-        or frames.dtype != np.uint8
-    ):
-        got = (
-            f"{frames.shape} {frames.dtype}"
-            if isinstance(frames, np.ndarray)
-            else type(frames).__name__
-        )
-        raise ValueError(f"estimate_depth: frames must be a [N, H, W, 3] uint8 array, got {got}")
+    check_frames(frames, "estimate_depth: frames")
     n, h, w = frames.shape[:3]
     if len(cameras) != n:
         raise ValueError(f"estimate_depth: {n} frames but {len(cameras)} cameras")

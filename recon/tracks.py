@@ -50,7 +50,8 @@ class TrackConfig:
     refine_tol: float = 2.0  # keep the chained position where the refined one differs by more (px)
 
 
-def _check_frames(frames: np.ndarray, name: str = "frames") -> None:
+def check_frames(frames: np.ndarray, name: str = "frames") -> None:
+    """Raise a ValueError naming ``name`` unless frames is a non-empty [N, H, W, 3] uint8 array."""
     if (
         not isinstance(frames, np.ndarray)
         or frames.ndim != 4
@@ -222,7 +223,7 @@ def compute_tracks(
     taken from it when present and stored into it otherwise (estimate_depth reuses them).
     """
     cfg = cfg or TrackConfig()
-    _check_frames(frames)
+    check_frames(frames)
     if cfg.window < 1:
         raise ValueError(f"TrackConfig.window must be >= 1, got {cfg.window}")
     n, h, w = frames.shape[:3]
