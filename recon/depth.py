@@ -47,7 +47,9 @@ class DepthConfig:
     )
     mask_margin: int = 4  # px by which given dynamic masks are grown (flow bleeds across edges)
     fill_holes: bool = True  # interpolate holes (confidence stays 0 there)
-    far_depth: float = 100.0  # depth of unobservable frames when no frame of the clip is observable
+    # depth of unobservable frames when no frame of the clip is observable (a number in
+    # cameras.info["far_depth"], e.g. the far shell of a rotation-only camera model, wins)
+    far_depth: float = 100.0
 
 
 def _check_inputs(frames: np.ndarray, cameras: Cameras, masks: np.ndarray | None) -> None:
@@ -370,21 +372,24 @@ def estimate_depth(
         )
     depth[conf <= 0] = 0
     observable = (conf > 0).mean(axis=(1, 2)) >= cfg.min_observable
-    _finish(depth, conf, observable, cfg)
+    hint = cameras.info.get("far_depth") if isinstance(cameras.info, dict) else None
+    far = float(hint) if isinstance(hint, (int, float)) and hint > 0 else cfg.far_depth
+    _finish(depth, conf, observable, far, cfg.fill_holes)
     return Depth(depth, conf)
 
 
-def _finish(depth: np.ndarray, conf: np.ndarray, observable: np.ndarray, cfg: DepthConfig) -> None:
-    """Fill holes (or leave them 0) and give unobservable frames a constant far depth."""
+def _finish(
+    depth: np.ndarray, conf: np.ndarray, observable: np.ndarray, far_default: float, fill: bool
+) -> None:
+    """Fill holes (or leave them 0) and give unobservable frames a constant far depth: the 95th
+    percentile of the observable frames' depths, or ``far_default`` if no frame is observable."""
     seen = depth[observable]
     far = (
-        float(np.percentile(seen[seen > 0], 95))
-        if seen.size and (seen > 0).any()
-        else cfg.far_depth
+        float(np.percentile(seen[seen > 0], 95)) if seen.size and (seen > 0).any() else far_default
     )
     for i in range(len(depth)):
         if not observable[i]:
             depth[i] = far
             conf[i] = 0
-        elif cfg.fill_holes:
+        elif fill:
             depth[i] = fill_depth(depth[i], conf[i] > 0)

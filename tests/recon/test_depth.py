@@ -72,6 +72,8 @@ def test_rotation_only_gives_far_constant_with_no_confidence(motion):
     d = estimate_depth(clip.video.frames, clip.cameras, DepthConfig(offsets=(1, 2)))
     assert (d.confidence == 0).all()
     assert np.all(d.depth == DepthConfig().far_depth)
+    shell = Cameras(clip.cameras.K, clip.cameras.T_cam_world, 160, 96, info={"far_depth": 2.5})
+    assert np.all(estimate_depth(clip.video.frames, shell, DepthConfig(offsets=(1,))).depth == 2.5)
 
 
 def test_exact_flow_gives_exact_depth():
