@@ -140,8 +140,8 @@ def _shade(
         sel = order[starts[i + 1] : starts[i + 2]]
         if len(sel) == 0:
             continue
-        d = tuple(flat_dirs[k, sel] for k in range(3))
-        z = flat_depth[sel]
+        d = tuple(np.take(flat_dirs[k], sel) for k in range(3))
+        z = np.take(flat_depth, sel)
         s = surface(prim, t, centre, d, z)
         faces[sel] = s.face
         nx, ny, nz = s.normal
