@@ -2,7 +2,8 @@
 
 - ``track_epe``: median end-point error (pixels) of predicted tracks against ground-truth tracks
   of the same query points, over the (frame, track) pairs where the ground truth is visible, the
-  prediction exists (visible) and ``mask`` selects the track (e.g. static tracks only).
+  prediction exists (visible) and ``mask`` selects the track (e.g. static tracks only). A
+  track's query frame (its first visible frame, where it is exact by construction) is left out.
 - ``track_metrics``: the same plus mean EPE, the fraction of ground-truth-visible pairs the
   prediction covers (so dropping hard tracks cannot buy a low EPE unnoticed), the fraction within
   1 px, and the fraction of predicted-visible pairs that are truly visible.
@@ -43,6 +44,9 @@ def _pairs(
     if sel.shape != (k,):
         raise ValueError(f"track mask must be [K] = [{k}] bool, got {sel.shape}")
     gt_vis = gt.visible & sel[None, :]
+    # each track's query frame (its first visible one) is exact by construction: not scored
+    first = np.argmax(pred.visible, axis=0)
+    gt_vis[first, np.arange(k)] = False
     both = gt_vis & pred.visible & np.isfinite(pred.xy).all(axis=2)
     err = np.linalg.norm(pred.xy[both].astype(np.float64) - gt.xy[both], axis=1)
     return err, gt_vis, both

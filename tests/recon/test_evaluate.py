@@ -42,8 +42,16 @@ def test_track_metrics_counts_coverage():
     vis = np.ones((4, 10), bool)
     vis[2:, :5] = False  # half the tracks lost after frame 1
     m = track_metrics(_tracks(np.zeros((4, 10, 2)), vis), gt)
-    assert m["coverage"] == pytest.approx(30 / 40) and m["epe_median"] == 0.0
-    assert m["within_1px"] == 1.0 and m["visible_precision"] == 1.0 and m["pairs"] == 30
+    # frame 0 is every track's query frame and is not scored: 20 of 30 pairs are covered
+    assert m["coverage"] == pytest.approx(20 / 30) and m["epe_median"] == 0.0
+    assert m["within_1px"] == 1.0 and m["visible_precision"] == 1.0 and m["pairs"] == 20
+
+
+def test_query_frame_is_not_scored():
+    gt = _tracks(np.zeros((3, 4, 2)))
+    pred = _tracks(np.zeros((3, 4, 2)))
+    pred.xy[1:] += 2.0  # exact at the query frame only, then 2 * sqrt(2) off
+    assert track_epe(pred, gt) == pytest.approx(2 * np.sqrt(2))
 
 
 def test_query_points():
