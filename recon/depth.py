@@ -26,7 +26,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from recon.tracks import FlowConfig, check_frames, compose_flow, compute_flow, make_dis
+from recon.tracks import (
+    FlowConfig,
+    check_frames,
+    compose_flow,
+    compute_flow,
+    make_dis,
+    structure_tensor,
+)
 from recon.types import Cameras, Depth
 
 
@@ -102,17 +109,6 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, nearest: bool = Fal
     return cv2.remap(
         img, x.astype(np.float32), y.astype(np.float32), mode, borderMode=cv2.BORDER_REPLICATE
     )
-
-
-def _structure(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Structure tensor (Ixx, Ixy, Iyy) of a lightly smoothed grey image, averaged over a patch.
-
-    Gradients are in grey levels per pixel; the blur keeps sensor noise from passing for texture.
-    """
-    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
-    ix = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
-    iy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
-    return tuple(cv2.GaussianBlur(a, (0, 0), 3.0) for a in (ix * ix, ix * iy, iy * iy))
 
 
 def _triangulate(
@@ -201,7 +197,7 @@ class _Frame:
             np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)
         )
         self.rays = _rays(K, w, h)
-        self.sxx, self.sxy, self.syy = _structure(gray)
+        self.sxx, self.sxy, self.syy = structure_tensor(gray)
 
 
 def _view(

@@ -48,6 +48,9 @@ class TrackConfig:
     fb_abs: float = 1.5  # forward-backward tolerance: |f(x) + b(x + f(x))| < fb_abs + fb_rel |f(x)|
     fb_rel: float = 0.05
     refine_tol: float = 2.0  # keep the chained position where the refined one differs by more (px)
+    # no tracks are seeded where the image has less texture than this: the smaller eigenvalue of
+    # the structure tensor, (grey levels / px)^2; there the flow is made up by smoothing (0 = off)
+    min_texture: float = 0.1
 
 
 def check_frames(frames: np.ndarray, name: str = "frames") -> None:
@@ -168,6 +171,34 @@ def grid_points(width: int, height: int, nx: int, ny: int) -> np.ndarray:
     return np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float32)
 
 
+def structure_tensor(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Structure tensor (Ixx, Ixy, Iyy) [H, W] each of a grey image, (grey levels / px)^2.
+
+    The image is blurred lightly first (sensor noise is not texture) and the tensor is averaged
+    over a window about the size of a DIS patch.
+    """
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    ix = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
+    iy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
+    return tuple(cv2.GaussianBlur(x, (0, 0), 3.0) for x in (ix * ix, ix * iy, iy * iy))
+
+
+def texture_strength(gray: np.ndarray) -> np.ndarray:
+    """Smaller eigenvalue [H, W] of the structure tensor: flow is ill-determined where it is small."""
+    a, b, c = structure_tensor(gray)
+    return 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
+
+
+def _textured(seeds: np.ndarray, gray: np.ndarray, min_texture: float) -> np.ndarray:
+    """The seeds [K, 2] that sit on enough texture."""
+    if min_texture <= 0 or len(seeds) == 0:
+        return seeds
+    strength = texture_strength(gray)
+    u = np.clip(seeds[:, 0].astype(np.int64), 0, gray.shape[1] - 1)
+    v = np.clip(seeds[:, 1].astype(np.int64), 0, gray.shape[0] - 1)
+    return seeds[strength[v, u] >= min_texture]
+
+
 def _cells(xy: np.ndarray, width: int, height: int, nx: int, ny: int) -> np.ndarray:
     cx = np.clip((xy[:, 0] * nx / width).astype(np.int64), 0, nx - 1)
     cy = np.clip((xy[:, 1] * ny / height).astype(np.int64), 0, ny - 1)
@@ -232,8 +263,8 @@ def compute_tracks(
     gray = [_gray(f) for f in frames]
     dis = make_dis(cfg.flow)
     store = _TrackStore(n)
-    live = store.add(0, grid)
-    pos = grid.copy()
+    pos = _textured(grid, gray[0], cfg.min_texture)
+    live = store.add(0, pos)
     anchor_t, anchor_pos, chain = 0, pos.copy(), None
     for t in tqdm(range(n - 1), desc="tracks", disable=not progress, leave=False):
         fwd = _cached_flow(flows, gray, t, t + 1, dis)
@@ -266,7 +297,9 @@ def compute_tracks(
             if cfg.reseed:
                 occupied = np.zeros(nx * ny, bool)
                 occupied[_cells(pos, w, h, nx, ny)] = True
-                seeds = grid[~occupied[_cells(grid, w, h, nx, ny)]]
+                seeds = _textured(
+                    grid[~occupied[_cells(grid, w, h, nx, ny)]], gray[t + 1], cfg.min_texture
+                )
                 if len(seeds):
                     live = np.concatenate([live, store.add(t + 1, seeds)])
                     pos = np.concatenate([pos, seeds])

@@ -148,7 +148,9 @@ def _shade(
         cos = np.abs(nx * d[0] + ny * d[1] + nz * d[2]) / np.sqrt(
             d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
         )
-        log_footprint = np.log2(z / (f * np.sqrt(np.maximum(cos, 0.05))))  # pixel size on the surface
+        log_footprint = np.log2(
+            z / (f * np.sqrt(np.maximum(cos, 0.05)))
+        )  # pixel size on the surface
         light_term = ambient + (1 - ambient) * np.maximum(nx * lx + ny * ly + nz * lz, 0)
         for m, mat in enumerate(prim.materials):
             if len(prim.materials) == 1:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,12 +15,11 @@ from recon.tracks import (
     compute_tracks,
     grid_points,
     sample_flow,
+    texture_strength,
 )
 
 
 def _texture(h: int = 96, w: int = 128, seed: int = 0) -> np.ndarray:
-    import cv2
-
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (0, 0), 1.2)
     return np.ascontiguousarray(img)
@@ -95,7 +95,7 @@ def test_tracks_shapes_nan_and_reseeding():
     clip = make_clip(
         15, num_frames=23, width=160, height=96, camera_motion="sideways", motion_blur_prob=0.0
     )
-    cfg = TrackConfig(grid=(20, 12), window=10)
+    cfg = TrackConfig(grid=(20, 12), window=10, min_texture=0.0)
     tr = compute_tracks(clip.video.frames, cfg)
     n, k = tr.visible.shape
     assert tr.xy.shape == (n, k, 2) and n == 23 and k >= 240
@@ -105,8 +105,21 @@ def test_tracks_shapes_nan_and_reseeding():
     # a track is one unbroken run of frames
     runs = np.diff(tr.visible.astype(np.int8), axis=0)
     assert ((runs == 1).sum(axis=0) + tr.visible[0]).max() == 1
-    short = compute_tracks(clip.video.frames, TrackConfig(grid=(20, 12), window=5, max_length=5))
+    short = compute_tracks(
+        clip.video.frames, TrackConfig(grid=(20, 12), window=5, max_length=5, min_texture=0.0)
+    )
     assert short.visible.sum(axis=0).max() <= 5
+
+
+def test_no_tracks_on_textureless_areas():
+    img = _texture()
+    img[:, 64:] = 128  # right half uniform
+    frames = np.stack([img, img, img])
+    assert texture_strength(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))[:, 80:].max() < 1e-3
+    tr = compute_tracks(frames, TrackConfig(grid=(32, 24)))
+    seeded = tr.xy[0][tr.visible[0]]
+    assert len(seeded) > 200 and seeded[:, 0].max() < 80
+    assert compute_tracks(frames, TrackConfig(grid=(32, 24), min_texture=0.0)).visible[0].all()
 
 
 def test_flow_cache_is_filled_and_reused():
