@@ -132,6 +132,7 @@ class Pipeline:
             raise PipelineError(f"masks must be pred, gt or none, got {self.cfg.masks!r}")
         self.runner = StageRunner(self.out, force=self.force, log=self._log)
         self.fp: dict[str, str] = {}
+        self.flows: dict = {}  # optical flows computed by the tracks stage, reused by depth
 
     def _log(self, msg: str) -> None:
         if not self.quiet:
@@ -206,7 +207,7 @@ class Pipeline:
         def run() -> dict:
             if self._geometry_source("tracks", ["tracks.npz"]):
                 return {"copied_from": str(self.geometry_from)}
-            tr = compute_tracks(video.frames, self.cfg.tracks, progress=not self.quiet)
+            tr = compute_tracks(video.frames, self.cfg.tracks, flows=self.flows, progress=not self.quiet)
             atomic_save_npz(path, xy=tr.xy, visible=tr.visible)
             return {"tracks": int(tr.xy.shape[1])}
 
@@ -252,7 +253,8 @@ class Pipeline:
         def run() -> dict:
             if self._geometry_source("depth", ["depth.npz"]):
                 return {"copied_from": str(self.geometry_from)}
-            d = estimate_depth(video.frames, cameras, self.cfg.depth, progress=not self.quiet)
+            d = estimate_depth(video.frames, cameras, self.cfg.depth, flows=self.flows, progress=not self.quiet)
+            self.flows.clear()
             atomic_save_npz(path, depth=d.depth.astype(np.float32), confidence=d.confidence.astype(np.float32))
             valid = d.depth > 0
             return {"valid_frac": float(valid.mean()), "mean_confidence": float(d.confidence[valid].mean()) if valid.any() else 0.0}
