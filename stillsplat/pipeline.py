@@ -253,7 +253,9 @@ class Pipeline:
         def run() -> dict:
             if self._geometry_source("depth", ["depth.npz"]):
                 return {"copied_from": str(self.geometry_from)}
-            d = estimate_depth(video.frames, cameras, self.cfg.depth, flows=self.flows, progress=not self.quiet)
+            same_flow = self.cfg.depth.flow == self.cfg.tracks.flow
+            flows = self.flows if same_flow else None
+            d = estimate_depth(video.frames, cameras, self.cfg.depth, flows=flows, progress=not self.quiet)
             self.flows.clear()
             atomic_save_npz(path, depth=d.depth.astype(np.float32), confidence=d.confidence.astype(np.float32))
             valid = d.depth > 0
