@@ -32,7 +32,7 @@ from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
 from segmentation.masks import SegmentationConfig, segment_video
-from segmentation.metrics import mask_metrics
+from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth
 from splatting.losses import psnr, ssim
@@ -396,8 +396,8 @@ class Pipeline:
             pred_full = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks.final])
             coarse_full = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_LINEAR) for c in masks.coarse])
             metrics["mask_metrics"] = {
-                "refined": mask_metrics(pred_full, gt_full),
-                "coarse": mask_metrics(coarse_full > self.cfg.segmentation.threshold, gt_full),
+                "refined": sequence_metrics(pred_full, gt_full),
+                "coarse": sequence_metrics(coarse_full > self.cfg.segmentation.threshold, gt_full),
             }
         atomic_write_json(self.out / "metrics.json", metrics)
         return metrics
