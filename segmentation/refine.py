@@ -1,0 +1,337 @@
+"""Point-query refinement of coarse dynamic masks (the paper's Algorithm 1).
+
+Algorithm 1 (β = 0.3, γ = 5): P ← the dynamic pixels of the coarse mask C. While P is not empty,
+sample a pixel p of P uniformly (seeded) and query the segmenter with p, giving a segment S. If
+|S| ≥ γ and |S ∩ C| / |S| ≥ β the segment is kept and its pixels are removed from P; otherwise
+only p is removed. The refined mask is the union of the kept segments and C.
+
+Segmenters implement :class:`PromptSegmenter` (``set_image(image)``, ``query_point(xy) -> mask``).
+Two backends ship:
+
+- :class:`RegionSegmenter` (default, needs no downloaded weights): superpixels of the image merged
+  bottom-up by colour, semantic-feature and edge similarity, computed once per image; a query
+  returns the merged region under the point.
+- :class:`Sam2Segmenter`: SAM2's image predictor, used when the ``sam2`` package is installed and
+  a checkpoint is configured.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+
+@runtime_checkable
+class PromptSegmenter(Protocol):
+    """An image segmenter prompted with one point.
+
+    ``set_image(image [H, W, 3] uint8)`` prepares an image (expensive, once per image);
+    ``query_point((x, y))`` returns the segment [H, W] bool under the continuous pixel position
+    (x, y) (the centre of pixel (u, v) is (u + 0.5, v + 0.5)).
+
+    A segmenter whose answer is the same for every pixel of the returned segment (a partition of
+    the image) may set ``partition = True``: Algorithm 1 then drops a rejected segment's pixels
+    from P at once, which gives the same result as querying each of them.
+    """
+
+    def set_image(self, image: np.ndarray) -> None: ...
+
+    def query_point(self, xy: tuple[float, float]) -> np.ndarray: ...
+
+
+@dataclass
+class RefineConfig:
+    enabled: bool = True  # False = the ablation without refinement (final = coarse)
+    beta: float = 0.3  # minimum share of a segment inside the coarse mask
+    gamma: int = 5  # minimum segment size in pixels
+    seed: int = 0
+    max_queries: int | None = None  # cap on segmenter queries per image (None = until P is empty)
+    backend: Literal["regions", "sam2"] = "regions"
+    # RegionSegmenter
+    superpixel_px: int = 8  # mean superpixel side in pixels
+    compactness: float = 12.0  # SLIC compactness (higher = more regular superpixels)
+    merge_threshold: float = 1.0  # stop merging regions when their distance exceeds this
+    colour_scale: float = 12.0  # Lab distance that counts as 1
+    semantic_weight: float = 1.0  # weight of (1 - cosine similarity) of semantic features
+    edge_weight: float = 1.0  # weight of the mean Lab gradient along the shared boundary / colour_scale
+    max_region_share: float = 0.25  # regions never grow beyond this share of the image
+    # Sam2Segmenter
+    sam2_checkpoint: str | None = None
+    sam2_config: str | None = None  # model config name, e.g. "configs/sam2.1/sam2.1_hiera_t.yaml"
+
+
+def refine_mask(
+    coarse: np.ndarray,  # [H, W] bool
+    segmenter: PromptSegmenter,
+    *,
+    beta: float = 0.3,
+    gamma: int = 5,
+    seed: int | np.random.Generator = 0,
+    max_queries: int | None = None,
+) -> np.ndarray:
+    """Algorithm 1 on one image; ``segmenter.set_image`` must have been called. Returns [H, W] bool."""
+    coarse = np.asarray(coarse)
+    if coarse.ndim != 2:
+        raise ValueError(f"refine_mask: coarse mask must be [H, W], got {coarse.shape}")
+    coarse = coarse.astype(bool)
+    h, w = coarse.shape
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    partition = bool(getattr(segmenter, "partition", False))
+    remaining = coarse.ravel().copy()  # P
+    final = coarse.ravel().copy()
+    n_left = int(remaining.sum())
+    queries = 0
+    while n_left > 0 and (max_queries is None or queries < max_queries):
+        # uniform sample among the remaining pixels without listing them every time
+        k = int(rng.integers(n_left))
+        p = int(np.flatnonzero(remaining)[k])
+        y, x = divmod(p, w)
+        seg = np.asarray(segmenter.query_point((x + 0.5, y + 0.5)))
+        queries += 1
+        if seg.shape != (h, w):
+            raise ValueError(f"segmenter returned a mask of shape {seg.shape}, expected {(h, w)}")
+        seg = seg.astype(bool).ravel()
+        size = int(seg.sum())
+        inside = int(np.count_nonzero(seg & coarse.ravel()))
+        if size >= gamma and inside >= beta * size:
+            final |= seg
+            remaining &= ~seg
+        elif partition and seg[p]:
+            remaining &= ~seg
+        remaining[p] = False
+        n_left = int(remaining.sum())
+    return final.reshape(h, w)
+
+
+def refine_masks(
+    frames: np.ndarray,  # [N, H, W, 3] uint8
+    coarse: np.ndarray,  # [N, H, W] bool
+    segmenter: PromptSegmenter,
+    cfg: RefineConfig | None = None,
+    *,
+    features: np.ndarray | None = None,  # [N, C, h, w] semantic maps for segmenters that use them
+    progress: bool = False,
+) -> np.ndarray:
+    """Algorithm 1 on every frame (seeded per frame from ``cfg.seed``). Returns [N, H, W] bool."""
+    from tqdm import tqdm
+
+    cfg = cfg or RefineConfig()
+    if frames.shape[:3] != coarse.shape:
+        raise ValueError(f"refine_masks: frames {frames.shape} and coarse masks {coarse.shape} disagree")
+    if not cfg.enabled:
+        return coarse.astype(bool).copy()
+    out = np.zeros(coarse.shape, bool)
+    for i in tqdm(range(len(frames)), desc="refine", disable=not progress, leave=False):
+        if not coarse[i].any():
+            continue
+        if features is not None and isinstance(segmenter, RegionSegmenter):
+            segmenter.set_image(frames[i], features=features[i])
+        else:
+            segmenter.set_image(frames[i])
+        rng = np.random.default_rng([cfg.seed, i])
+        out[i] = refine_mask(coarse[i], segmenter, beta=cfg.beta, gamma=cfg.gamma, seed=rng, max_queries=cfg.max_queries)
+    return out
+
+
+# ----------------------------------------------------------------------------- default backend
+
+
+def _region_means(labels: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """labels [H, W] int in [0, n), values [H, W, C] -> per-label means [n, C]."""
+    flat = labels.ravel()
+    counts = np.bincount(flat, minlength=n).astype(np.float64)
+    out = np.stack([np.bincount(flat, values[..., c].ravel(), minlength=n) for c in range(values.shape[-1])], -1)
+    return out / np.maximum(counts, 1)[:, None]
+
+
+class RegionSegmenter:
+    """Superpixels merged bottom-up by colour, semantic features and boundary edges.
+
+    ``set_image(image, features=None)``: SLIC superpixels in Lab, then greedy merging of the most
+    similar adjacent pair (distance = mean-Lab difference / colour_scale + semantic_weight ·
+    (1 - cosine of mean semantic features) + edge_weight · mean Lab gradient on the shared
+    boundary / colour_scale), until no pair is closer than ``merge_threshold``. ``features`` is an
+    optional [C, h, w] semantic map covering the image (any resolution).
+    """
+
+    partition = True
+
+    def __init__(self, cfg: RefineConfig | None = None):
+        self.cfg = cfg or RefineConfig()
+        self.labels: np.ndarray | None = None  # [H, W] int region per pixel
+
+    def set_image(self, image: np.ndarray, features: np.ndarray | None = None) -> None:
+        from skimage.segmentation import slic
+
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"RegionSegmenter.set_image: expected [H, W, 3] uint8, got {image.shape} {image.dtype}")
+        cfg = self.cfg
+        h, w = image.shape[:2]
+        lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
+        lab[..., 0] *= 100.0 / 255.0
+        lab[..., 1:] -= 128.0
+        n_seg = max(2, (h * w) // max(1, cfg.superpixel_px**2))
+        sp = slic(image, n_segments=n_seg, compactness=cfg.compactness, start_label=0, enforce_connectivity=True)
+        sp = np.unique(sp, return_inverse=True)[1].reshape(h, w)
+        self.labels = self._merge(sp, lab, features)
+
+    def _merge(self, sp: np.ndarray, lab: np.ndarray, features: np.ndarray | None) -> np.ndarray:
+        cfg = self.cfg
+        h, w = sp.shape
+        n = int(sp.max()) + 1
+        count = np.bincount(sp.ravel(), minlength=n).astype(np.float64)
+        colour = _region_means(sp, lab, n)  # [n, 3]
+        sem = None
+        if features is not None and cfg.semantic_weight > 0:
+            if features.ndim != 3:
+                raise ValueError(f"RegionSegmenter: features must be [C, h, w], got {features.shape}")
+            f = np.ascontiguousarray(np.asarray(features, np.float32).transpose(1, 2, 0))
+            f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h, w, -1)
+            sem = _region_means(sp, f, n)
+        # gradient magnitude of Lab, for boundary strength
+        gx = np.abs(np.diff(lab, axis=1)).sum(-1)  # [H, W-1]
+        gy = np.abs(np.diff(lab, axis=0)).sum(-1)  # [H-1, W]
+        # adjacency with boundary length and summed gradient
+        a = np.concatenate([sp[:, :-1].ravel(), sp[:-1, :].ravel()])
+        b = np.concatenate([sp[:, 1:].ravel(), sp[1:, :].ravel()])
+        g = np.concatenate([gx.ravel(), gy.ravel()])
+        keep = a != b
+        a, b, g = a[keep], b[keep], g[keep]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        key = lo.astype(np.int64) * n + hi
+        uniq, inv = np.unique(key, return_inverse=True)
+        blen = np.bincount(inv).astype(np.float64)
+        bsum = np.bincount(inv, g).astype(np.float64)
+        edges: dict[int, dict[int, list[float]]] = {i: {} for i in range(n)}
+        for k, length, gsum in zip(uniq.tolist(), blen.tolist(), bsum.tolist()):
+            i, j = divmod(k, n)
+            edges[i][j] = [length, gsum]
+            edges[j][i] = edges[i][j]
+
+        max_size = cfg.max_region_share * h * w
+
+        def dist(i: int, j: int) -> float:
+            d = float(np.linalg.norm(colour[i] - colour[j])) / cfg.colour_scale
+            if sem is not None:
+                si, sj = sem[i], sem[j]
+                cos = float(si @ sj) / (float(np.linalg.norm(si) * np.linalg.norm(sj)) + 1e-8)
+                d += cfg.semantic_weight * (1.0 - cos)
+            length, gsum = edges[i][j]
+            d += cfg.edge_weight * gsum / max(length, 1.0) / cfg.colour_scale
+            return d
+
+        # lazy heap of (distance, i, j, version of i, version of j); stale entries are skipped
+        heap = [(dist(i, j), i, j, 0, 0) for i in range(n) for j in edges[i] if i < j]
+        heapq.heapify(heap)
+        parent = np.arange(n)
+        alive = np.ones(n, bool)
+        version = np.zeros(n, np.int64)
+        while heap:
+            d, i, j, vi, vj = heapq.heappop(heap)
+            if d > cfg.merge_threshold:
+                break
+            if not (alive[i] and alive[j]) or version[i] != vi or version[j] != vj:
+                continue
+            if count[i] + count[j] > max_size:
+                continue
+            # merge j into i
+            tot = count[i] + count[j]
+            colour[i] = (colour[i] * count[i] + colour[j] * count[j]) / tot
+            if sem is not None:
+                sem[i] = (sem[i] * count[i] + sem[j] * count[j]) / tot
+            count[i] = tot
+            alive[j] = False
+            parent[j] = i
+            for k, (length, gsum) in edges.pop(j).items():
+                del edges[k][j]
+                if k == i:
+                    continue
+                if k in edges[i]:
+                    edges[i][k][0] += length
+                    edges[i][k][1] += gsum
+                else:
+                    edges[i][k] = [length, gsum]
+                    edges[k][i] = edges[i][k]
+            version[i] += 1
+            for k in edges[i]:
+                a_, b_ = (i, k) if i < k else (k, i)
+                heapq.heappush(heap, (dist(a_, b_), a_, b_, version[a_], version[b_]))
+        # resolve parents
+        root = parent.copy()
+        while True:
+            nxt = root[root]
+            if np.array_equal(nxt, root):
+                break
+            root = nxt
+        return root[sp]
+
+    def query_point(self, xy: tuple[float, float]) -> np.ndarray:
+        if self.labels is None:
+            raise RuntimeError("RegionSegmenter.query_point called before set_image")
+        h, w = self.labels.shape
+        u = min(max(int(np.floor(xy[0])), 0), w - 1)
+        v = min(max(int(np.floor(xy[1])), 0), h - 1)
+        return self.labels == self.labels[v, u]
+
+
+# ----------------------------------------------------------------------------- SAM2 backend
+
+
+def sam2_available(cfg: RefineConfig) -> bool:
+    """True when the ``sam2`` package imports and a checkpoint and model config are configured."""
+    if not cfg.sam2_checkpoint or not cfg.sam2_config:
+        return False
+    try:
+        import sam2  # noqa: F401
+    except ImportError:
+        return False
+    from pathlib import Path
+
+    return Path(cfg.sam2_checkpoint).is_file()
+
+
+class Sam2Segmenter:
+    """SAM2's image predictor; a query returns the highest-scoring of its three candidate masks."""
+
+    partition = False
+
+    def __init__(self, checkpoint: str, config: str, device: str | None = None):
+        import torch
+
+        try:
+            from sam2.build_sam import build_sam2
+            from sam2.sam2_image_predictor import SAM2ImagePredictor
+        except ImportError as e:
+            raise ImportError("the sam2 refinement backend needs the sam2 package (pip install sam2)") from e
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.predictor = SAM2ImagePredictor(build_sam2(config, checkpoint, device=device))
+
+    def set_image(self, image: np.ndarray) -> None:
+        self.predictor.set_image(image)
+
+    def query_point(self, xy: tuple[float, float]) -> np.ndarray:
+        # SAM2 takes point coordinates in pixels with the same continuous convention
+        masks, scores, _ = self.predictor.predict(
+            point_coords=np.array([[xy[0], xy[1]]], np.float32),
+            point_labels=np.array([1], np.int32),
+            multimask_output=True,
+        )
+        return np.asarray(masks[int(np.argmax(scores))]) > 0.5
+
+
+def build_segmenter(cfg: RefineConfig | None = None) -> PromptSegmenter:
+    """The configured backend: SAM2 when asked for and available, else the region segmenter."""
+    cfg = cfg or RefineConfig()
+    if cfg.backend == "sam2":
+        if not sam2_available(cfg):
+            raise ValueError(
+                "refine.backend=sam2 needs the sam2 package and refine.sam2_checkpoint (an existing file) "
+                "and refine.sam2_config; install sam2 or set refine.backend=regions"
+            )
+        return Sam2Segmenter(cfg.sam2_checkpoint, cfg.sam2_config)
+    return RegionSegmenter(cfg)
