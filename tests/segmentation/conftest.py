@@ -49,7 +49,8 @@ def make_scene(
         deps.append(cam[:, 2])
     xy = np.stack(xys).astype(np.float32)
     z = np.stack(deps)
-    visible = (xy[..., 0] > 1) & (xy[..., 0] < W - 1) & (xy[..., 1] > 1) & (xy[..., 1] < H - 1) & (z > 0)
+    m = image_scale  # margin, proportional to the image size
+    visible = (xy[..., 0] > m) & (xy[..., 0] < W - m) & (xy[..., 1] > m) & (xy[..., 1] < H - m) & (z > 0)
     depth = np.zeros((n, H, W), np.float32)
     r = max(1, round(2 * image_scale))
     for t in range(n):

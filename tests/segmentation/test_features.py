@@ -82,11 +82,14 @@ def test_features_do_not_depend_on_image_size(scene):
     a = window_features(*scene(image_scale=1.0)[:3], None, 0)
     b = window_features(*scene(image_scale=2.0)[:3], None, 0)
     assert np.array_equal(a.track_ids, b.track_ids)
-    # painted depth maps differ by a pixel at edges: compare robustly
     diff = np.abs(a.traj - b.traj)
-    per_channel = np.median(diff.reshape(-1, diff.shape[-1]), axis=0)
-    assert per_channel.max() < 1e-2, {CHANNELS[i]: float(v) for i, v in enumerate(per_channel) if v >= 1e-2}
-    assert np.mean(diff > 0.05) < 0.01
+    depth_based = [CH[c] for c in ("logd", "dlogd", "res_dep", "res_dep_rel", "dep_incons", "base_ref")]
+    other = [i for i in range(len(CHANNELS)) if i not in depth_based]
+    # channels that do not use the depth maps agree exactly
+    assert diff[..., other].max() < 1e-3, {CHANNELS[i]: float(diff[..., i].max()) for i in other}
+    # the test scene paints depth in squares, which differ by a pixel at their edges between sizes
+    assert np.median(diff[..., depth_based]) < 1e-2
+    assert np.mean(diff[..., depth_based] > 0.05) < 0.1
 
 
 def test_works_without_depth_and_rejects_bad_input(scene):
