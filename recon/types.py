@@ -23,6 +23,9 @@ class Video:
     gt_masks: np.ndarray | None = None  # [N, H, W] bool, True = dynamic
     source: str = ""  # where the frames came from
     fps: float | None = None
+    # Ground-truth masks at the source resolution (masks are scored there), when the frames were resized.
+    gt_masks_full: np.ndarray | None = None  # [N, H0, W0] bool
+    full_size: tuple[int, int] | None = None  # (width, height) of the source frames; None = same as frames
 
     def __post_init__(self) -> None:
         if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
@@ -31,6 +34,12 @@ class Video:
             raise ValueError(f"Video has {len(self.frames)} frames but {len(self.names)} names")
         if self.gt_masks is not None and self.gt_masks.shape != self.frames.shape[:3]:
             raise ValueError(f"Video.gt_masks shape {self.gt_masks.shape} != frames {self.frames.shape[:3]}")
+        if self.gt_masks_full is not None:
+            if self.gt_masks_full.ndim != 3 or len(self.gt_masks_full) != len(self.frames):
+                raise ValueError(f"Video.gt_masks_full must be [N, H0, W0], got {self.gt_masks_full.shape}")
+            size = (int(self.gt_masks_full.shape[2]), int(self.gt_masks_full.shape[1]))
+            if self.full_size is not None and tuple(self.full_size) != size:
+                raise ValueError(f"Video.gt_masks_full is {size[0]}x{size[1]} but full_size is {self.full_size}")
 
     @property
     def height(self) -> int:
@@ -42,6 +51,11 @@ class Video:
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
+
+    @property
+    def masks_for_scoring(self) -> np.ndarray | None:  # [N, H0, W0] bool
+        """Ground-truth masks at the source resolution (falls back to ``gt_masks``)."""
+        return self.gt_masks_full if self.gt_masks_full is not None else self.gt_masks
 
 
 @dataclass
@@ -105,6 +119,42 @@ class Cameras:
             return cls(K, T, int(data["width"]), int(data["height"]), [f["name"] for f in frames], data.get("info", {}))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path} is not a valid cameras.json ({e})") from e
+
+
+@dataclass
+class SparsePoints:
+    """Sparse 3D points of a reconstruction, in the world frame of the matching ``Cameras``."""
+
+    xyz: np.ndarray  # [P, 3] float64
+    rgb: np.ndarray  # [P, 3] uint8
+    error: np.ndarray  # [P] float64 mean reprojection error in pixels (0 = unknown)
+    # Optional observations (which frame sees which point where), for COLMAP export and checks.
+    obs_frame: np.ndarray | None = None  # [M] int64 frame index
+    obs_point: np.ndarray | None = None  # [M] int64 index into xyz
+    obs_xy: np.ndarray | None = None  # [M, 2] float32 pixel position (centres at +0.5)
+
+    def __post_init__(self) -> None:
+        p = len(self.xyz)
+        self.xyz = np.asarray(self.xyz, dtype=np.float64).reshape(p, 3)
+        self.rgb = np.asarray(self.rgb, dtype=np.uint8).reshape(p, 3)
+        self.error = np.asarray(self.error, dtype=np.float64).reshape(p)
+        obs = (self.obs_frame, self.obs_point, self.obs_xy)
+        if any(o is not None for o in obs):
+            if any(o is None for o in obs):
+                raise ValueError("SparsePoints: obs_frame, obs_point and obs_xy go together")
+            m = len(self.obs_frame)
+            self.obs_frame = np.asarray(self.obs_frame, dtype=np.int64).reshape(m)
+            self.obs_point = np.asarray(self.obs_point, dtype=np.int64).reshape(m)
+            self.obs_xy = np.asarray(self.obs_xy, dtype=np.float32).reshape(m, 2)
+            if m and (self.obs_point.min() < 0 or self.obs_point.max() >= p):
+                raise ValueError("SparsePoints.obs_point indexes outside xyz")
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @classmethod
+    def empty(cls) -> SparsePoints:
+        return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0))
 
 
 @dataclass
