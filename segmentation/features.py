@@ -395,15 +395,17 @@ def _semantic(maps: np.ndarray | None, xy: np.ndarray, vis: np.ndarray, W: int, 
     s = _sample_maps(maps, xy, W, H)  # [T, K, C]
     w = vis[..., None].astype(np.float32)
     mean = (s * w).sum(0) / np.maximum(w.sum(0), 1.0)  # [K, C]
-    mean = mean - mean.mean(0, keepdims=True)
-    u, sv, _ = np.linalg.svd(mean.astype(np.float64), full_matrices=False)
-    m = min(comps, len(sv))
-    # whitened scores: unit variance per component over the window's tracks
-    scores = u[:, :m] * np.sqrt(k)
+    mean = (mean - mean.mean(0, keepdims=True)).astype(np.float64)
+    # principal axes from the C x C covariance (cheaper than an SVD of the K x C matrix)
+    evals, evecs = np.linalg.eigh(mean.T @ mean / k)
+    order = np.argsort(evals)[::-1]
+    m = min(comps, len(evals))
+    evals, evecs = evals[order[:m]], evecs[:, order[:m]]
+    good = evals > 1e-10 * max(float(evals[0]), 1e-30)
+    scores = (mean @ evecs) / np.sqrt(np.where(good, evals, 1.0))  # unit variance per component
     # a deterministic sign: the largest-magnitude score of each component is positive
     sign = np.sign(scores[np.abs(scores).argmax(0), np.arange(m)])
-    out[:, :m] = scores * np.where(sign == 0, 1, sign)
-    out[:, :m] *= (sv[:m] > 1e-6 * max(sv[0], 1e-12))
+    out[:, :m] = scores * np.where(sign == 0, 1, sign) * good
     return out
 
 

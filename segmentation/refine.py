@@ -189,9 +189,26 @@ class RegionSegmenter:
         if features is not None and cfg.semantic_weight > 0:
             if features.ndim != 3:
                 raise ValueError(f"RegionSegmenter: features must be [C, h, w], got {features.shape}")
-            f = np.ascontiguousarray(np.asarray(features, np.float32).transpose(1, 2, 0))
-            f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h, w, -1)
-            sem = _region_means(sp, f, n)
+            # nearest feature cell of every other pixel, averaged per superpixel
+            c, fh, fw = features.shape
+            ys = np.arange(0, h, 2)
+            xs = np.arange(0, w, 2)
+            iy = np.minimum(((ys + 0.5) * fh / h).astype(int), fh - 1)
+            ix = np.minimum(((xs + 0.5) * fw / w).astype(int), fw - 1)
+            cell = (iy[:, None] * fw + ix[None, :]).ravel()
+            lab_sub = sp[ys][:, xs].ravel()
+            flat = np.asarray(features, np.float32).reshape(c, -1)[:, cell]  # [C, P]
+            cnt = np.bincount(lab_sub, minlength=n).astype(np.float64)
+            sem = np.stack([np.bincount(lab_sub, flat[i], minlength=n) for i in range(c)], -1) / np.maximum(cnt, 1)[:, None]
+            # superpixels missed by the subsampling take their centre pixel's cell
+            missing = np.flatnonzero(cnt == 0)
+            if len(missing):
+                yy, xx = np.nonzero(np.isin(sp, missing))
+                first = {}
+                for y_, x_ in zip(yy, xx):
+                    first.setdefault(int(sp[y_, x_]), (y_, x_))
+                for lbl, (y_, x_) in first.items():
+                    sem[lbl] = features[:, min(int((y_ + 0.5) * fh / h), fh - 1), min(int((x_ + 0.5) * fw / w), fw - 1)]
         # gradient magnitude of Lab, for boundary strength
         gx = np.abs(np.diff(lab, axis=1)).sum(-1)  # [H, W-1]
         gy = np.abs(np.diff(lab, axis=0)).sum(-1)  # [H-1, W]

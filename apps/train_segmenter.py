@@ -1,0 +1,84 @@
+"""Train the trajectory classifier on synthetic clips and write its weights and validation figures.
+
+    python apps/train_segmenter.py [--config FILE] [--set KEY=VALUE ...] [--quiet]
+
+Writes the weights (``out``, default segmentation/weights/segmenter.pt), the resolved training
+configuration (``<out stem>.yaml``) and the validation figures and training curve
+(``<out stem>.json``). Generated clips are cached under ``cache`` and reused by later runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+from pathlib import Path
+
+import _bootstrap  # noqa: F401
+import torch
+
+from segmentation.masks import save_classifier
+from segmentation.synthdata import available_sources
+from segmentation.training import (
+    TrainConfig,
+    build_cache,
+    evaluate,
+    load_windows,
+    pixel_validation,
+    train,
+)
+from stillsplat.config import add_config_arguments, load_config, save_config, to_dict
+from stillsplat.io import atomic_write_json
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_arguments(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args()
+    cfg = load_config(TrainConfig, args.config, args.overrides)
+    progress = not args.quiet
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    wall0, cpu0 = time.time(), time.process_time()
+    train_paths = build_cache(cfg, "train", progress=progress)
+    val_paths = build_cache(cfg, "val", progress=progress)
+    gen_children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    train_windows, val_windows = load_windows(train_paths), load_windows(val_paths)
+    model, history = train(cfg, train_windows, val_windows, progress=progress)
+    final = evaluate(model, val_windows, cfg.threshold)
+    pixels = pixel_validation(model, cfg, progress=progress)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    sources = {}
+    for w in train_windows:
+        for k in ("tracks", "cameras", "depth"):
+            key = f"{k}:{w.info[k]}"
+            sources[key] = sources.get(key, 0) + 1
+    info = {
+        "trained_on": "synthetic clips from recon.synthetic.make_clip",
+        "train_windows": len(train_windows),
+        "val_windows": len(val_windows),
+        "geometry_sources": sources,
+        "real_stages_available": available_sources(),
+        "validation_tracks": final,
+        "validation_pixels": pixels,
+        "history": history,
+        "cpu_s": {
+            "main": time.process_time() - cpu0,
+            "workers": gen_children.ru_utime + gen_children.ru_stime,
+            "total": time.process_time() - cpu0 + children.ru_utime + children.ru_stime,
+        },
+        "wall_s": time.time() - wall0,
+        "threads": cfg.threads,
+        "workers": cfg.workers,
+    }
+    save_classifier(out, model, cfg.features, {"train_config": to_dict(cfg), "validation_tracks": final, "validation_pixels": pixels})
+    save_config(cfg, out.with_suffix(".yaml"))
+    atomic_write_json(out.with_suffix(".json"), info)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    print(f"validation tracks: {final}")
+    print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
+
+
+if __name__ == "__main__":
+    main()

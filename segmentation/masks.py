@@ -1,0 +1,189 @@
+"""Dynamic masks of a video: track probabilities -> coarse masks -> point-query refinement.
+
+    masks = segment_video(video, tracks, cameras, depth, SegmentationConfig())
+    masks.coarse  # [N, H, W] float32 probability that a pixel is dynamic
+    masks.final   # [N, H, W] bool after refinement
+
+Coarse masks: every track of every window is classified by the trajectory classifier; its
+probability is splatted at its positions in the window's frames with a Gaussian whose width
+follows the track spacing, and normalised by the splatted weights (normalised convolution), so
+that the map interpolates between tracks. Far from any track the probability is 0. Pixels above
+the classification threshold α (the paper's 0.7) form the coarse mask, which the refinement
+(Algorithm 1) grows to the segments it overlaps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from recon.types import Cameras, Depth, Masks, Tracks, Video
+from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
+from segmentation.features import FeatureConfig, WindowFeatures, video_features
+from segmentation.network import NetworkConfig, TrajectoryClassifier
+from segmentation.refine import RefineConfig, build_segmenter, refine_masks
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "segmenter.pt"
+
+
+@dataclass
+class SegmentationConfig:
+    weights: str | None = None  # classifier weights; None = the ones shipped in segmentation/weights/
+    threshold: float = 0.7  # α: tracks / pixels above this probability are dynamic
+    splat_sigma: float = 0.7  # Gaussian splat width, as a share of the track spacing
+    min_weight: float = 0.05  # pixels with less splatted weight than this have no evidence (p = 0)
+    max_tracks: int = 4096  # tracks per classifier call (larger windows are split)
+    device: str | None = None  # torch device for the classifier and backbone; None = cpu
+    progress: bool = True
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+
+
+def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
+    """Write weights + the configs they were trained with (atomic)."""
+    from stillsplat.config import to_dict
+    from stillsplat.io import atomic_path
+
+    state = {k: v.detach().cpu().half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    payload = {"state_dict": state, "network": to_dict(model.cfg), "features": to_dict(features), "info": info}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_classifier(path: str | Path | None = None, device: str | torch.device | None = None) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
+    """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config, info)."""
+    from stillsplat.config import _build
+
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"classifier weights {path} do not exist; train them with `python apps/train_segmenter.py` "
+            "or set segmentation.weights to a trained file"
+        )
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        net_cfg = _build(NetworkConfig, payload["network"])
+        feat_cfg = _build(FeatureConfig, payload["features"])
+        model = TrajectoryClassifier(net_cfg)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise ValueError(f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere") from e
+    model.eval()
+    if device is not None:
+        model.to(device)
+    return model, feat_cfg, dict(payload.get("info", {}))
+
+
+@torch.no_grad()
+def classify_windows(
+    model: TrajectoryClassifier, windows: list[WindowFeatures], *, max_tracks: int = 4096, progress: bool = False
+) -> list[np.ndarray]:
+    """Probability [K] that each track of each window is dynamic."""
+    device = next(model.parameters()).device
+    out = []
+    for wf in tqdm(windows, desc="classify", disable=not progress, leave=False):
+        k = len(wf)
+        probs = np.zeros(k, np.float32)
+        for s in range(0, k, max_tracks):
+            sl = slice(s, s + max_tracks)
+            logits = model(
+                torch.from_numpy(wf.traj[sl])[None].to(device),
+                torch.from_numpy(wf.visible[sl])[None].to(device),
+                torch.from_numpy(wf.sem[sl])[None].to(device),
+            )
+            probs[sl] = torch.sigmoid(logits[0]).cpu().numpy()
+        out.append(probs)
+    return out
+
+
+def track_spacing(tracks: Tracks) -> float:
+    """Median distance from a visible track to its nearest visible neighbour (pixels)."""
+    from scipy.spatial import cKDTree
+
+    dists = []
+    n = len(tracks.xy)
+    for t in np.linspace(0, n - 1, min(n, 5)).astype(int):
+        p = tracks.xy[t][tracks.visible[t]]
+        if len(p) >= 2:
+            d, _ = cKDTree(p).query(p, k=2)
+            dists.append(d[:, 1])
+    return float(np.median(np.concatenate(dists))) if dists else 8.0
+
+
+def coarse_probabilities(
+    windows: list[WindowFeatures],
+    probs: list[np.ndarray],
+    n: int,
+    height: int,
+    width: int,
+    *,
+    sigma: float,
+    min_weight: float = 0.05,
+) -> np.ndarray:
+    """Normalised-convolution splat of per-track probabilities: [N, H, W] float32 in [0, 1]."""
+    num = np.zeros((n, height, width), np.float32)
+    den = np.zeros((n, height, width), np.float32)
+    for wf, p in zip(windows, probs):
+        for j, t in enumerate(wf.frames):
+            v = wf.visible[:, j]
+            if not v.any():
+                continue
+            xy = wf.xy[v, j]
+            u = np.clip(np.floor(xy[:, 0]).astype(int), 0, width - 1)
+            w = np.clip(np.floor(xy[:, 1]).astype(int), 0, height - 1)
+            np.add.at(num[t], (w, u), p[v])
+            np.add.at(den[t], (w, u), 1.0)
+    ksize = int(2 * round(3 * sigma) + 1)
+    out = np.zeros_like(num)
+    # weight of a lone track at its own position, to express min_weight in track units
+    peak = 1.0 / (2 * np.pi * sigma**2)
+    for t in range(n):
+        a = cv2.GaussianBlur(num[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
+        b = cv2.GaussianBlur(den[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
+        ok = b > min_weight * peak
+        out[t][ok] = a[ok] / b[ok]
+    return np.clip(out, 0.0, 1.0)
+
+
+def segment_video(
+    video: Video,
+    tracks: Tracks,
+    cameras: Cameras,
+    depth: Depth | None,
+    cfg: SegmentationConfig | None = None,
+    *,
+    model: TrajectoryClassifier | None = None,
+    backbone: torch.nn.Module | None = None,
+) -> Masks:
+    """Coarse and refined dynamic masks at the resolution of the cameras (the working resolution)."""
+    cfg = cfg or SegmentationConfig()
+    n = len(video)
+    if tracks.xy.shape[0] != n or len(cameras) != n:
+        raise ValueError(f"segment_video: {n} frames but tracks for {tracks.xy.shape[0]} and {len(cameras)} cameras")
+    W, H = cameras.width, cameras.height
+    frames = video.frames
+    if (video.width, video.height) != (W, H):
+        frames = np.stack([cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA) for f in frames])
+    device = torch.device(cfg.device) if cfg.device else torch.device("cpu")
+    if model is None:
+        model, feat_cfg, _ = load_classifier(cfg.weights, device)
+    else:
+        feat_cfg = cfg.features
+    if backbone is None:
+        backbone = build_backbone(cfg.backbone).to(device)
+    sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
+    windows = video_features(tracks, cameras, depth, sem, feat_cfg)
+    probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=cfg.progress)
+    spacing = track_spacing(tracks)
+    coarse = coarse_probabilities(windows, probs, n, H, W, sigma=cfg.splat_sigma * spacing, min_weight=cfg.min_weight)
+    seeds = coarse > cfg.threshold
+    segmenter = build_segmenter(cfg.refine)
+    final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)
+    return Masks(coarse=coarse, final=final)
