@@ -14,6 +14,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import cv2  # noqa: F401  load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
 import numpy as np
 
 from recon.types import Cameras, SparsePoints

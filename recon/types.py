@@ -25,21 +25,31 @@ class Video:
     fps: float | None = None
     # Ground-truth masks at the source resolution (masks are scored there), when the frames were resized.
     gt_masks_full: np.ndarray | None = None  # [N, H0, W0] bool
-    full_size: tuple[int, int] | None = None  # (width, height) of the source frames; None = same as frames
+    full_size: tuple[int, int] | None = (
+        None  # (width, height) of the source frames; None = same as frames
+    )
 
     def __post_init__(self) -> None:
         if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
-            raise ValueError(f"Video.frames must be [N, H, W, 3] uint8, got {self.frames.shape} {self.frames.dtype}")
+            raise ValueError(
+                f"Video.frames must be [N, H, W, 3] uint8, got {self.frames.shape} {self.frames.dtype}"
+            )
         if len(self.names) != len(self.frames):
             raise ValueError(f"Video has {len(self.frames)} frames but {len(self.names)} names")
         if self.gt_masks is not None and self.gt_masks.shape != self.frames.shape[:3]:
-            raise ValueError(f"Video.gt_masks shape {self.gt_masks.shape} != frames {self.frames.shape[:3]}")
+            raise ValueError(
+                f"Video.gt_masks shape {self.gt_masks.shape} != frames {self.frames.shape[:3]}"
+            )
         if self.gt_masks_full is not None:
             if self.gt_masks_full.ndim != 3 or len(self.gt_masks_full) != len(self.frames):
-                raise ValueError(f"Video.gt_masks_full must be [N, H0, W0], got {self.gt_masks_full.shape}")
+                raise ValueError(
+                    f"Video.gt_masks_full must be [N, H0, W0], got {self.gt_masks_full.shape}"
+                )
             size = (int(self.gt_masks_full.shape[2]), int(self.gt_masks_full.shape[1]))
             if self.full_size is not None and tuple(self.full_size) != size:
-                raise ValueError(f"Video.gt_masks_full is {size[0]}x{size[1]} but full_size is {self.full_size}")
+                raise ValueError(
+                    f"Video.gt_masks_full is {size[0]}x{size[1]} but full_size is {self.full_size}"
+                )
 
     @property
     def height(self) -> int:
@@ -71,12 +81,16 @@ class Cameras:
     width: int
     height: int
     names: list[str] = field(default_factory=list)
-    info: dict[str, Any] = field(default_factory=dict)  # how they were obtained (path taken, checks)
+    info: dict[str, Any] = field(
+        default_factory=dict
+    )  # how they were obtained (path taken, checks)
 
     def __post_init__(self) -> None:
         n = len(self.K)
         if self.K.shape != (n, 3, 3) or self.T_cam_world.shape != (n, 4, 4):
-            raise ValueError(f"Cameras: K {self.K.shape} and T_cam_world {self.T_cam_world.shape} must be [N,3,3], [N,4,4]")
+            raise ValueError(
+                f"Cameras: K {self.K.shape} and T_cam_world {self.T_cam_world.shape} must be [N,3,3], [N,4,4]"
+            )
 
     def __len__(self) -> int:
         return len(self.K)
@@ -89,7 +103,9 @@ class Cameras:
         """The same cameras for images resized to width x height."""
         sx, sy = width / self.width, height / self.height
         S = np.diag([sx, sy, 1.0])
-        return Cameras(S @ self.K, self.T_cam_world.copy(), width, height, list(self.names), dict(self.info))
+        return Cameras(
+            S @ self.K, self.T_cam_world.copy(), width, height, list(self.names), dict(self.info)
+        )
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -116,7 +132,14 @@ class Cameras:
             frames = data["frames"]
             K = np.array([f["K"] for f in frames], dtype=np.float64).reshape(-1, 3, 3)
             T = np.array([f["T_cam_world"] for f in frames], dtype=np.float64).reshape(-1, 4, 4)
-            return cls(K, T, int(data["width"]), int(data["height"]), [f["name"] for f in frames], data.get("info", {}))
+            return cls(
+                K,
+                T,
+                int(data["width"]),
+                int(data["height"]),
+                [f["name"] for f in frames],
+                data.get("info", {}),
+            )
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path} is not a valid cameras.json ({e})") from e
 

@@ -1,0 +1,210 @@
+"""Checks that camera poses explain the *static* scene, not a moving object.
+
+A structure-from-motion run can "succeed" (every frame registered, sub-pixel reprojection error)
+by reconstructing a large moving object that the camera follows (DAVIS motocross-jump: the bike).
+The registration count cannot tell; the background can. For a static scene point seen at pixel
+``x_a`` in frame a, its position in frame b must lie on the *positive-depth* part of the epipolar
+line: the segment from the point at infinity ``K_b R_ab K_a^-1 x_a`` (depth -> inf) towards the
+epipole (depth -> the nearest plausible depth). For a rotating camera that segment shrinks to the
+point given by the infinite homography, so one residual covers both pans and translations.
+
+``static_consistency`` measures, with dense optical flow between frame pairs, the fraction of
+reliable pixels whose flow lands within ``tol_px`` of that segment. Pixels are the static ones when
+masks are known; otherwise a band along the image border, where the static scene almost always is
+(a followed subject sits inside the frame, not along all four edges).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FlowMatchConfig:
+    step: int = 4  # sample every step-th pixel
+    fb_max_px: float = 1.0  # forward-backward consistency limit
+    min_eig: float = 2e-4  # minimum structure-tensor eigenvalue (gray in [0, 1], 5x5 window)
+    preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
+
+
+def dis_flow(
+    a: np.ndarray, b: np.ndarray, preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
+) -> np.ndarray:
+    """Dense flow from RGB/gray uint8 image a to b (DIS).  [H, W, 2] float32, x' = x + flow."""
+    ga = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a
+    gb = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY) if b.ndim == 3 else b
+    dis = cv2.DISOpticalFlow_create(preset)
+    return dis.calc(ga, gb, None)
+
+
+def flow_matches(
+    a: np.ndarray,  # [H, W, 3] uint8
+    b: np.ndarray,  # [H, W, 3] uint8
+    cfg: FlowMatchConfig = FlowMatchConfig(),
+    keep: np.ndarray | None = None,  # [H, W] bool: pixels of a to consider (e.g. static)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reliable point matches a -> b from dense flow: forward-backward consistent, textured.
+
+    Returns ``(xa [M, 2], xb [M, 2])`` float64 in continuous pixel coordinates (centre at +0.5).
+    """
+    h, w = a.shape[:2]
+    fw = dis_flow(a, b, cfg.preset)
+    bw = dis_flow(b, a, cfg.preset)
+    ys, xs = np.mgrid[cfg.step // 2 : h : cfg.step, cfg.step // 2 : w : cfg.step]
+    ys, xs = ys.ravel(), xs.ravel()
+    f = fw[ys, xs].astype(np.float64)
+    xb = np.stack([xs + f[:, 0], ys + f[:, 1]], 1)
+    inside = (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
+    back = cv2.remap(
+        bw,
+        xb[:, 0].astype(np.float32).reshape(-1, 1),
+        xb[:, 1].astype(np.float32).reshape(-1, 1),
+        cv2.INTER_LINEAR,
+    )
+    fb = np.linalg.norm(f + back.reshape(-1, 2), axis=1)
+    gray = (
+        cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        if a.ndim == 3
+        else a.astype(np.float32) / 255.0
+    )
+    eig = cv2.cornerMinEigenVal(gray, 5)[ys, xs]
+    ok = inside & (fb < cfg.fb_max_px) & (eig > cfg.min_eig)
+    if keep is not None:
+        ok &= keep[ys, xs]
+    xa = np.stack([xs, ys], 1).astype(np.float64)[ok] + 0.5
+    return xa, xb[ok] + 0.5
+
+
+def static_residual(
+    xa: np.ndarray,  # [M, 2] pixels in frame a
+    xb: np.ndarray,  # [M, 2] matching pixels in frame b
+    K_a: np.ndarray,  # [3, 3]
+    K_b: np.ndarray,  # [3, 3]
+    T_a: np.ndarray,  # [4, 4] T_cam_world of frame a
+    T_b: np.ndarray,  # [4, 4] T_cam_world of frame b
+    min_depth: float,  # nearest plausible scene depth in frame a (same units as the translations)
+) -> np.ndarray:  # [M] pixels; inf where no positive depth projects into b
+    """Distance from ``xb`` to the image in b of the ray of ``xa`` for depths in [min_depth, inf)."""
+    T_ab = T_b @ np.linalg.inv(T_a)
+    R, t = T_ab[:3, :3], T_ab[:3, 3]
+    rays = np.linalg.solve(K_a, np.c_[xa, np.ones(len(xa))].T).T  # [M, 3], z = 1
+    inf_pt = rays @ R.T  # camera-b coordinates of the point at infinity (direction)
+    w_max = 1.0 / max(min_depth, 1e-12)
+    # X_b(w) ~ R ray + t w for inverse depth w in [0, w_max]; keep the part in front of camera b
+    z0, tz = inf_pt[:, 2], t[2]
+    eps = 1e-9
+    lo = np.zeros(len(xa))
+    hi = np.full(len(xa), w_max)
+    if tz < 0:
+        hi = np.minimum(hi, (z0 - eps) / -tz)
+    elif tz > 0:
+        lo = np.maximum(lo, (eps - z0) / tz)
+    valid = (hi > lo) & ((z0 > eps) | (tz > 0))
+    res = np.full(len(xa), np.inf)
+    if not valid.any():
+        return res
+    P0 = inf_pt[valid] + np.outer(lo[valid], t)
+    P1 = inf_pt[valid] + np.outer(hi[valid], t)
+    p0 = (P0 @ K_b.T)[:, :2] / (P0 @ K_b.T)[:, 2:3]
+    p1 = (P1 @ K_b.T)[:, :2] / (P1 @ K_b.T)[:, 2:3]
+    seg = p1 - p0
+    q = xb[valid] - p0
+    s = np.clip(
+        np.einsum("ij,ij->i", q, seg) / np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18), 0.0, 1.0
+    )
+    res[valid] = np.linalg.norm(q - s[:, None] * seg, axis=1)
+    return res
+
+
+def border_band(height: int, width: int, frac: float) -> np.ndarray:  # [H, W] bool
+    """Pixels within ``frac`` of the image size from any edge."""
+    band = np.zeros((height, width), bool)
+    bh, bw = max(1, int(round(frac * height))), max(1, int(round(frac * width)))
+    band[:bh] = band[-bh:] = True
+    band[:, :bw] = band[:, -bw:] = True
+    return band
+
+
+@dataclass(frozen=True)
+class StaticCheckConfig:
+    tol_px: float = 2.0  # a pixel is explained when its flow lands this close to the static segment
+    n_pairs: int = 8  # frame pairs evaluated, spread over the clip
+    max_gap: int = 5  # frames between the two frames of a pair (shorter clips use less)
+    border_frac: float = 0.2  # width of the border band used when no masks are known
+    min_depth_quantile: float = (
+        0.02  # nearest plausible depth: this quantile of the sparse depths ...
+    )
+    min_depth_factor: float = 0.5  # ... times this factor
+    flow: FlowMatchConfig = FlowMatchConfig()
+
+
+def pair_schedule(n: int, n_pairs: int, max_gap: int) -> list[tuple[int, int]]:
+    """Up to ``n_pairs`` (a, a + gap) pairs spread evenly over ``n`` frames."""
+    gap = int(max(1, min(max_gap, (n - 1) // 3 if n > 3 else 1)))
+    starts = np.unique(np.linspace(0, n - 1 - gap, min(n_pairs, n - gap)).round().astype(int))
+    return [(int(a), int(a) + gap) for a in starts]
+
+
+def min_scene_depth(cameras_T: np.ndarray, xyz: np.ndarray, cfg: StaticCheckConfig) -> float:
+    """A lower bound for static depths from sparse points ([N, 4, 4] poses, [P, 3] points)."""
+    if len(xyz) == 0:
+        return 1e-3 * _baseline_scale(cameras_T)
+    depths = []
+    for T in cameras_T[:: max(1, len(cameras_T) // 10)]:
+        z = xyz @ T[:3, :3].T[:, 2] + T[2, 3]
+        depths.append(z[z > 0])
+    d = np.concatenate(depths) if depths else np.zeros(0)
+    if d.size == 0:
+        return 1e-3 * _baseline_scale(cameras_T)
+    return float(np.quantile(d, cfg.min_depth_quantile) * cfg.min_depth_factor)
+
+
+def _baseline_scale(T: np.ndarray) -> float:
+    centres = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
+    return float(max(np.linalg.norm(centres - centres.mean(0), axis=1).max(), 1e-6))
+
+
+def static_consistency(
+    frames: np.ndarray,  # [N, H, W, 3] uint8
+    K: np.ndarray,  # [N, 3, 3]
+    T_cam_world: np.ndarray,  # [N, 4, 4]
+    *,
+    min_depth: float,
+    masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic
+    valid: np.ndarray | None = None,  # [N] bool: frames whose pose is estimated (others skipped)
+    cfg: StaticCheckConfig = StaticCheckConfig(),
+) -> dict:
+    """Fraction of reliable static (or border) pixels whose motion the poses explain.
+
+    Returns ``{"frac": float, "region": "static"|"border", "pixels": int, "pairs": [[a, b, frac], ...]}``;
+    ``frac`` is nan when no pixel could be evaluated (textureless or no valid pairs).
+    """
+    n, h, w = frames.shape[:3]
+    if K.shape != (n, 3, 3) or T_cam_world.shape != (n, 4, 4):
+        raise ValueError(f"static_consistency: K {K.shape}, T {T_cam_world.shape} for {n} frames")
+    region = "static" if masks is not None else "border"
+    keep_all = border_band(h, w, cfg.border_frac) if masks is None else None
+    ok_total = n_total = 0
+    pairs = []
+    for a, b in pair_schedule(n, cfg.n_pairs, cfg.max_gap):
+        if valid is not None and not (valid[a] and valid[b]):
+            continue
+        keep = ~masks[a] if masks is not None else keep_all
+        xa, xb = flow_matches(frames[a], frames[b], cfg.flow, keep)
+        if masks is not None and len(xb):
+            # the matched pixel in b must be static too
+            ib = np.clip(xb.astype(int), 0, [w - 1, h - 1])
+            sel = ~masks[b][ib[:, 1], ib[:, 0]]
+            xa, xb = xa[sel], xb[sel]
+        if len(xa) == 0:
+            continue
+        r = static_residual(xa, xb, K[a], K[b], T_cam_world[a], T_cam_world[b], min_depth)
+        good = int((r < cfg.tol_px).sum())
+        ok_total += good
+        n_total += len(r)
+        pairs.append([a, b, good / len(r)])
+    frac = ok_total / n_total if n_total else float("nan")
+    return {"frac": frac, "region": region, "pixels": n_total, "pairs": pairs}

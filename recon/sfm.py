@@ -1,0 +1,683 @@
+"""Cameras (shared intrinsics + a pose per frame) from a video in which things move.
+
+    cameras, points = estimate_cameras(video, CameraConfig(), masks=None, workdir=None)
+
+Default backend: COLMAP through pycolmap on the CPU. SIFT features are extracted once (dynamic
+pixels masked out when masks are known), matched sequentially, then mapping paths are tried in
+order until one passes the acceptance checks:
+
+1. ``incremental``  incremental mapping, one shared camera with free focal length (a few seeds:
+   the mapper is randomised and sometimes fails on a clip it usually solves);
+2. ``fixed_focal``  the same with the focal length fixed (``fixed_focal`` px, else 1.2 max(W, H)):
+   rescues pure pans, on which self-calibration runs away;
+3. ``global``       global mapping (GLOMAP, bundled as ``pycolmap.global_mapping``);
+4. ``rotation_only`` a rotation-only model (``recon.rotation_model``) for static cameras and pure
+   pans: rotations from homographies, a focal length from them when the pan is wide enough, and
+   sparse points on a far shell. Always produces a pose for every frame.
+
+Acceptance checks (``CameraConfig``): enough frames registered, enough points, mean reprojection
+error, a plausible focal length and radial distortion, and **static consistency**
+(``recon.pose_checks``): the poses must explain the motion of the static background (static pixels
+when masks are known, else the image border), which catches a reconstruction of a followed moving
+object that registers every frame. A camera that does not move at all goes straight to
+``rotation_only``.
+
+The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
+stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
+first camera with the median point depth scaled to 1. ``Cameras.info`` records the path taken,
+why, every attempt with its checks, and which frames were interpolated.
+
+Other backends (e.g. a learned pose/depth model) plug in through ``register_backend``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2  # load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from recon.pose_checks import (
+    StaticCheckConfig,
+    border_band,
+    flow_matches,
+    min_scene_depth,
+    static_consistency,
+)
+from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
+from recon.types import Cameras, SparsePoints, Video
+
+PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
+
+
+@dataclass
+class CameraConfig:
+    backend: str = "colmap"  # a name registered with register_backend
+    paths: tuple[str, ...] = PATHS  # mapping paths tried in order (subset of PATHS)
+    camera_model: str = "SIMPLE_RADIAL"  # COLMAP model of the shared camera while mapping
+    fixed_focal: float = 0.0  # focal length in pixels for the fixed_focal path (0 = 1.2 max(W, H))
+    release_focal_gain: float = (
+        0.1  # fixed_focal: free the focal length when that cuts the error by 10%
+    )
+    max_features: int = 4096  # SIFT features per image
+    overlap: int = 10  # sequential matching: each frame is matched with this many next frames
+    mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
+    incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
+    seed: int = 0
+    num_threads: int = -1  # COLMAP threads (-1 = all cores)
+    pinhole: bool = True  # re-adjust the accepted model with zero distortion (K-only cameras)
+    # acceptance checks
+    min_registered_frac: float = 0.9
+    min_points: int = 1000
+    max_reproj_px: float = 1.0
+    f_over_w_range: tuple[float, float] = (0.3, 3.0)
+    max_abs_k1: float = 1.0
+    static_check: bool = True
+    min_static_frac: float = 0.6  # static consistency needed to accept a model
+    static: StaticCheckConfig = field(default_factory=StaticCheckConfig)
+    still_camera_px: float = 0.5  # median motion below which the camera counts as not moving
+    rotation: RotationModelConfig = field(default_factory=RotationModelConfig)
+    verbose: bool = False  # let COLMAP print its log
+
+
+class CameraBackend(Protocol):
+    """Anything that turns a video into cameras + sparse points."""
+
+    def estimate(
+        self,
+        video: Video,
+        cfg: CameraConfig,
+        *,
+        masks: np.ndarray | None,
+        workdir: Path,
+        progress: bool,
+    ) -> tuple[Cameras, SparsePoints]: ...
+
+
+_BACKENDS: dict[str, Callable[[], CameraBackend]] = {}
+
+
+def register_backend(name: str, factory: Callable[[], CameraBackend]) -> None:
+    """Make ``CameraConfig(backend=name)`` use ``factory()``."""
+    _BACKENDS[name] = factory
+
+
+def estimate_cameras(
+    video: Video,
+    cfg: CameraConfig | None = None,
+    *,
+    masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic (GT or a previous pass)
+    workdir: str | Path | None = None,  # keeps COLMAP's database and models when given
+    progress: bool = False,
+) -> tuple[Cameras, SparsePoints]:
+    """Cameras for every frame of ``video`` (at its resolution) and sparse static points."""
+    cfg = cfg or CameraConfig()
+    n = len(video)
+    if n < 2:
+        raise ValueError(f"estimate_cameras: need at least 2 frames, got {n}")
+    if masks is not None:
+        masks = np.asarray(masks, dtype=bool)
+        if masks.shape != video.frames.shape[:3]:
+            raise ValueError(
+                f"estimate_cameras: masks {masks.shape} must match frames {video.frames.shape[:3]}"
+            )
+    unknown = [p for p in cfg.paths if p not in PATHS]
+    if unknown or not cfg.paths:
+        raise ValueError(f"CameraConfig.paths: unknown {unknown}; choose from {list(PATHS)}")
+    if cfg.backend not in _BACKENDS:
+        raise ValueError(
+            f"CameraConfig.backend {cfg.backend!r} is not registered; available: {sorted(_BACKENDS)}"
+        )
+    backend = _BACKENDS[cfg.backend]()
+    t0 = time.process_time()
+    with _workdir(workdir) as wd:
+        cams, pts = backend.estimate(video, cfg, masks=masks, workdir=wd, progress=progress)
+    if len(cams) != n or (cams.width, cams.height) != (video.width, video.height):
+        raise RuntimeError(
+            f"camera backend {cfg.backend!r} returned {len(cams)} cameras of {cams.width}x{cams.height} "
+            f"for {n} frames of {video.width}x{video.height}"
+        )
+    cams.names = list(video.names)
+    cams.info.setdefault("backend", cfg.backend)
+    cams.info["cpu_s"] = time.process_time() - t0
+    cams.info["masks_used"] = masks is not None
+    return cams, pts
+
+
+@contextlib.contextmanager
+def _workdir(workdir: str | Path | None) -> Iterator[Path]:
+    if workdir is not None:
+        p = Path(workdir)
+        p.mkdir(parents=True, exist_ok=True)
+        yield p
+    else:
+        with tempfile.TemporaryDirectory(prefix="stillsplat-sfm-") as tmp:
+            yield Path(tmp)
+
+
+# ----------------------------------------------------------------------------- shared helpers
+
+
+@dataclass
+class Model:
+    """A candidate reconstruction: poses for some frames, shared-or-per-frame K, points."""
+
+    K: np.ndarray  # [N, 3, 3]
+    T: np.ndarray  # [N, 4, 4] (identity where not registered)
+    registered: np.ndarray  # [N] bool
+    points: SparsePoints
+    k1: float = 0.0
+    reproj_px: float = float("nan")
+    notes: dict[str, Any] = field(default_factory=dict)  # path-specific figures for the report
+
+
+def interpolate_poses(T: np.ndarray, registered: np.ndarray) -> np.ndarray:  # [N, 4, 4]
+    """Fill unregistered frames: slerp rotations and lerp camera centres between registered
+    neighbours, hold the nearest registered pose at the ends."""
+    idx = np.flatnonzero(registered)
+    if len(idx) == 0:
+        raise ValueError("interpolate_poses: no registered frame")
+    out = T.copy()
+    if len(idx) == len(T):
+        return out
+    R = T[idx, :3, :3]
+    C = -np.einsum("nji,nj->ni", R, T[idx, :3, 3])  # centres
+    missing = np.flatnonzero(~registered)
+    if len(idx) == 1:
+        out[missing] = T[idx[0]]
+        return out
+    slerp = Slerp(idx, Rotation.from_matrix(R))
+    tq = np.clip(missing, idx[0], idx[-1])
+    Rm = slerp(tq).as_matrix()
+    Cm = np.stack([np.interp(tq, idx, C[:, k]) for k in range(3)], 1)
+    out[missing, :3, :3] = Rm
+    out[missing, :3, 3] = -np.einsum("nij,nj->ni", Rm, Cm)
+    out[missing, 3] = [0, 0, 0, 1]
+    return out
+
+
+def normalize_gauge(T: np.ndarray, points: SparsePoints) -> tuple[np.ndarray, SparsePoints, float]:
+    """World = first camera; scale so that the median depth of the points (over the cameras) is 1."""
+    T0_inv = np.linalg.inv(T[0])
+    T_new = T @ T0_inv
+    xyz = points.xyz @ T[0, :3, :3].T + T[0, :3, 3]
+    scale = 1.0
+    if len(xyz):
+        z = np.concatenate(
+            [xyz @ Ti[:3, :3].T[:, 2] + Ti[2, 3] for Ti in T_new[:: max(1, len(T) // 10)]]
+        )
+        z = z[z > 0]
+        if z.size:
+            scale = 1.0 / float(np.median(z))
+    T_new[:, :3, 3] *= scale
+    pts = SparsePoints(
+        xyz * scale, points.rgb, points.error, points.obs_frame, points.obs_point, points.obs_xy
+    )
+    return T_new, pts, scale
+
+
+def camera_motion_px(
+    frames: np.ndarray, masks: np.ndarray | None = None, border_frac: float = 0.2
+) -> float:
+    """Median image motion (pixels) of the static pixels (masks known) or of the image border,
+    between the first frame and the middle and last frames."""
+    n, h, w = frames.shape[:3]
+    motion = []
+    for b in sorted({n // 2, n - 1} - {0}):
+        keep = border_band(h, w, border_frac) if masks is None else ~masks[0]
+        xa, xb = flow_matches(frames[0], frames[b], keep=keep)
+        if len(xa):
+            motion.append(float(np.median(np.linalg.norm(xb - xa, axis=1))))
+    return max(motion) if motion else 0.0
+
+
+def check_model(
+    model: Model, video: Video, cfg: CameraConfig, masks: np.ndarray | None
+) -> tuple[dict, list[str]]:
+    """The acceptance checks of a candidate; returns (figures, reasons it fails)."""
+    n, w = len(video), video.width
+    reg = int(model.registered.sum())
+    f = float(np.median(model.K[model.registered, 0, 0])) if reg else float("nan")
+    figures: dict[str, Any] = {
+        "registered": reg,
+        "frames": n,
+        "points": len(model.points),
+        "reproj_px": float(model.reproj_px),
+        "f_over_w": f / w,
+        "k1": float(model.k1),
+        **model.notes,
+    }
+    reasons = []
+    if reg < cfg.min_registered_frac * n:
+        reasons.append(f"registered {reg}/{n} frames < {cfg.min_registered_frac:.0%}")
+    if len(model.points) < cfg.min_points:
+        reasons.append(f"{len(model.points)} points < {cfg.min_points}")
+    if not model.reproj_px < cfg.max_reproj_px:
+        reasons.append(f"mean reprojection error {model.reproj_px:.2f} px >= {cfg.max_reproj_px}")
+    lo, hi = cfg.f_over_w_range
+    if not lo < f / w < hi:
+        reasons.append(f"f/W = {f / w:.2f} outside ({lo}, {hi})")
+    if not abs(model.k1) < cfg.max_abs_k1:
+        reasons.append(f"|k1| = {abs(model.k1):.2f} >= {cfg.max_abs_k1}")
+    if cfg.static_check and reg >= 2:  # also run on failed models: it tells what they followed
+        T = interpolate_poses(model.T, model.registered)
+        md = min_scene_depth(T[model.registered], model.points.xyz, cfg.static)
+        sc = static_consistency(
+            video.frames,
+            model.K,
+            T,
+            min_depth=md,
+            masks=masks,
+            valid=model.registered,
+            cfg=cfg.static,
+        )
+        figures["static_frac"] = sc["frac"]
+        figures["static_region"] = sc["region"]
+        if sc["frac"] < cfg.min_static_frac:  # nan (nothing to evaluate) passes
+            reasons.append(
+                f"poses explain only {sc['frac']:.0%} of the {sc['region']} pixels' motion "
+                f"(< {cfg.min_static_frac:.0%}): the model probably follows a moving object"
+            )
+    return figures, reasons
+
+
+def rotation_only_model(
+    video: Video, cfg: CameraConfig, masks: np.ndarray | None, progress: bool
+) -> tuple[Model, dict]:
+    """All cameras at the origin, rotations and focal length from homographies, far-shell points."""
+    frames = video.frames
+    focal = cfg.fixed_focal or None
+    R, f, info, _ = fit_rotation_model(
+        frames,
+        masks=masks,
+        focal=focal,
+        focal_prior=1.2 * max(video.width, video.height),
+        cfg=cfg.rotation,
+        progress=progress,
+    )
+    n = len(frames)
+    K = np.array([[f, 0, video.width / 2], [0, f, video.height / 2], [0, 0, 1.0]])
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = R
+    xyz, rgb, of, oxy = far_shell_points(
+        frames, R, K, masks=masks, radius=cfg.rotation.shell_radius, step=cfg.rotation.shell_step
+    )
+    pts = SparsePoints(xyz, rgb, np.zeros(len(xyz)), of, np.arange(len(xyz)), oxy)
+    model = Model(
+        np.tile(K, (n, 1, 1)),
+        T,
+        np.ones(n, bool),
+        pts,
+        0.0,
+        info.get("median_residual_px", float("nan")),
+    )
+    return model, info
+
+
+def finish(model: Model, video: Video, path: str, info: dict) -> tuple[Cameras, SparsePoints]:
+    """Interpolate missing poses, normalise the gauge, build ``Cameras``."""
+    interp = [video.names[i] for i in np.flatnonzero(~model.registered)]
+    T = interpolate_poses(model.T, model.registered)
+    K = model.K.copy()
+    if interp:  # unregistered frames take the shared (median) intrinsics
+        K[~model.registered] = np.median(model.K[model.registered], axis=0)
+    T, pts, scale = normalize_gauge(T, model.points)
+    info.update(
+        {"path": path, "interpolated": interp, "world": "first camera; median point depth = 1"}
+    )
+    return Cameras(K, T, video.width, video.height, list(video.names), info), pts
+
+
+# ----------------------------------------------------------------------------- COLMAP backend
+
+
+@contextlib.contextmanager
+def _quiet_colmap(verbose: bool) -> Iterator[None]:
+    import pycolmap
+
+    old = pycolmap.logging.minloglevel
+    if not verbose:
+        pycolmap.logging.minloglevel = 3  # failures are recorded in Cameras.info instead
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def _bundle_adjust(rec, options, verbose: bool = False) -> None:
+    """``pycolmap.bundle_adjustment`` logs at INFO whatever the log level (and resets it to 0):
+    keep the caller's level, and send the C++ stderr to /dev/null unless ``verbose``."""
+    import os
+    import sys
+
+    import pycolmap
+
+    level = pycolmap.logging.minloglevel
+    saved = None
+    if not verbose:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        os.close(devnull)
+    try:
+        pycolmap.bundle_adjustment(rec, options)
+    finally:
+        if saved is not None:
+            os.dup2(saved, 2)
+            os.close(saved)
+        pycolmap.logging.minloglevel = level
+
+
+class ColmapBackend:
+    """pycolmap on the CPU, with the fallback chain and checks of the module docstring."""
+
+    def estimate(
+        self,
+        video: Video,
+        cfg: CameraConfig,
+        *,
+        masks: np.ndarray | None,
+        workdir: Path,
+        progress: bool,
+    ) -> tuple[Cameras, SparsePoints]:
+        from tqdm import tqdm
+
+        attempts: list[dict] = []
+        info: dict[str, Any] = {"attempts": attempts}
+        bar = tqdm(total=len(cfg.paths), desc="cameras", disable=not progress, leave=False)
+        motion = camera_motion_px(video.frames, masks, cfg.static.border_frac)
+        info["camera_motion_px"] = motion
+        colmap_paths = [p for p in cfg.paths if p != "rotation_only"]
+        if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
+            info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
+            colmap_paths = []
+        with _quiet_colmap(cfg.verbose):
+            if colmap_paths:
+                self._features(video, cfg, masks, workdir)
+            for path in colmap_paths:
+                seeds = range(cfg.incremental_seeds) if path == "incremental" else range(1)
+                for k in seeds:
+                    t0 = time.process_time()
+                    bar.set_postfix_str(path)
+                    try:
+                        model = self._map(video, cfg, workdir, path, cfg.seed + k)
+                    except RuntimeError as e:
+                        attempts.append(
+                            {
+                                "path": path,
+                                "seed": cfg.seed + k,
+                                "passed": False,
+                                "reasons": [str(e)],
+                            }
+                        )
+                        continue
+                    figures, reasons = check_model(model, video, cfg, masks)
+                    attempt = {
+                        "path": path,
+                        "seed": cfg.seed + k,
+                        **figures,
+                        "passed": not reasons,
+                        "reasons": reasons,
+                    }
+                    attempt["cpu_s"] = time.process_time() - t0
+                    attempts.append(attempt)
+                    if not reasons:
+                        bar.close()
+                        info["reason"] = "passed all checks" + (
+                            ""
+                            if path == colmap_paths[0]
+                            else f" after {len(attempts) - 1} failed attempt(s)"
+                        )
+                        info["checks"] = figures
+                        return finish(model, video, path, {**info, **figures})
+                bar.update(1)
+        bar.close()
+        if "rotation_only" not in cfg.paths:
+            raise RuntimeError(
+                f"no camera path passed its checks ({'; '.join(a['path'] + ': ' + ', '.join(a['reasons']) for a in attempts)}); "
+                "add rotation_only to CameraConfig.paths to always get cameras"
+            )
+        t0 = time.process_time()
+        model, rinfo = rotation_only_model(video, cfg, masks, progress)
+        figures = {
+            "registered": len(video),
+            "frames": len(video),
+            "points": len(model.points),
+            "reproj_px": rinfo.get("median_residual_px", float("nan")),
+            "f_over_w": float(model.K[0, 0, 0] / video.width),
+            "k1": 0.0,
+            "rotation_inlier_frac": rinfo.get("inlier_frac"),
+            "focal_source": rinfo.get("focal_source"),
+        }
+        warnings = []
+        frac = rinfo.get("inlier_frac", float("nan"))
+        if not frac >= cfg.min_static_frac:
+            warnings.append(
+                f"the rotation-only model explains only {frac:.0%} of the matches: the camera also translates "
+                "and no reconstruction passed its checks; poses are approximate"
+            )
+        attempts.append(
+            {
+                "path": "rotation_only",
+                **figures,
+                "passed": not warnings,
+                "reasons": warnings,
+                "cpu_s": time.process_time() - t0,
+            }
+        )
+        info.setdefault("reason", "no structure-from-motion path passed its checks")
+        info["warnings"] = warnings
+        info["reliable"] = not warnings
+        info["rotation_model"] = rinfo
+        info["checks"] = figures
+        info["depth_hint"] = (
+            f"far shell of radius {cfg.rotation.shell_radius}: depth is not observable"
+        )
+        return finish(model, video, "rotation_only", {**info, **figures})
+
+    # --- COLMAP steps
+
+    def _features(
+        self, video: Video, cfg: CameraConfig, masks: np.ndarray | None, wd: Path
+    ) -> None:
+        import pycolmap
+
+        img_dir, mask_dir, db = wd / "images", wd / "masks", wd / "database.db"
+        for p in (img_dir, mask_dir):
+            p.mkdir(parents=True, exist_ok=True)
+        if db.exists():
+            db.unlink()
+        kernel = np.ones((2 * cfg.mask_dilate_px + 1,) * 2, np.uint8)
+        for i, frame in enumerate(video.frames):
+            name = f"{i:05d}.png"
+            cv2.imwrite(str(img_dir / name), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            if masks is not None:
+                dyn = (
+                    cv2.dilate(masks[i].astype(np.uint8), kernel)
+                    if cfg.mask_dilate_px
+                    else masks[i].astype(np.uint8)
+                )
+                cv2.imwrite(
+                    str(mask_dir / f"{name}.png"), np.where(dyn > 0, 0, 255).astype(np.uint8)
+                )
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = cfg.camera_model
+        if masks is not None:
+            reader.mask_path = str(mask_dir)
+        ext = pycolmap.FeatureExtractionOptions()
+        ext.use_gpu = False
+        ext.num_threads = cfg.num_threads
+        ext.sift.max_num_features = cfg.max_features
+        pycolmap.extract_features(
+            str(db),
+            str(img_dir),
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=ext,
+            device=pycolmap.Device.cpu,
+        )
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = cfg.overlap
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.use_gpu = False
+        matching.num_threads = cfg.num_threads
+        pycolmap.match_sequential(
+            str(db), matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+        )
+
+    def _set_fixed_focal(self, db_path: Path, focal: float) -> None:
+        import pycolmap
+
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            for cam in db.read_all_cameras():
+                params = np.array(cam.params, dtype=np.float64)
+                for i in cam.focal_length_idxs():
+                    params[i] = focal
+                for i in cam.extra_params_idxs():
+                    params[i] = 0.0
+                cam.params = params
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+        finally:
+            db.close()
+
+    def _map(self, video: Video, cfg: CameraConfig, wd: Path, path: str, seed: int) -> Model:
+        import pycolmap
+
+        db, img_dir = wd / "database.db", wd / "images"
+        out = wd / f"sparse_{path}_{seed}"
+        out.mkdir(parents=True, exist_ok=True)
+        fixed = path == "fixed_focal"
+        if fixed:
+            self._set_fixed_focal(db, cfg.fixed_focal or 1.2 * max(video.width, video.height))
+        if path in ("incremental", "fixed_focal"):
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.multiple_models = False
+            opts.num_threads = cfg.num_threads
+            opts.random_seed = seed
+            if fixed:
+                opts.ba_refine_focal_length = False
+                opts.ba_refine_extra_params = False
+                opts.mapper.abs_pose_refine_focal_length = False
+                opts.mapper.abs_pose_refine_extra_params = False
+            recs = pycolmap.incremental_mapping(str(db), str(img_dir), str(out), options=opts)
+        else:
+            opts = pycolmap.GlobalPipelineOptions()
+            opts.multiple_models = False
+            opts.num_threads = cfg.num_threads
+            opts.random_seed = seed
+            recs = pycolmap.global_mapping(str(db), str(img_dir), str(out), options=opts)
+        if not recs:
+            raise RuntimeError(f"{path} mapping produced no model")
+        rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        cam = next(iter(rec.cameras.values()))
+        extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+        k1 = extra[0] if extra else 0.0
+        if (
+            cfg.pinhole
+            and any(abs(e) > 0 for e in extra)
+            and rec.num_reg_images() >= 2
+            and abs(k1) < cfg.max_abs_k1
+        ):
+            self._pinhole_adjust(rec, cfg.verbose)
+        notes: dict[str, Any] = {}
+        if fixed and cfg.release_focal_gain > 0 and rec.num_reg_images() >= 2 and rec.num_points3D() >= 50:
+            notes = self._release_focal(rec, video.width, cfg)
+            rec = notes.pop("reconstruction", rec)
+        model = reconstruction_to_model(rec, len(video))
+        model.k1 = k1
+        model.notes = notes
+        return model
+
+    @staticmethod
+    def _release_focal(rec, width: int, cfg: CameraConfig) -> dict[str, Any]:
+        """Bundle-adjust a fixed-focal model with the focal length free; keep the result only when
+        the data clearly prefer it (the reprojection error drops by ``release_focal_gain``) and it
+        stays plausible. A pan leaves the focal length unobservable (the error barely changes);
+        a wide-angle clip with parallax pulls it to its true value."""
+        import pycolmap
+
+        before = float(rec.compute_mean_reprojection_error())
+        f_before = float(next(iter(rec.cameras.values())).focal_length)
+        trial = pycolmap.Reconstruction(rec)
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_extra_params = False
+        ba.print_summary = False
+        _bundle_adjust(trial, ba, cfg.verbose)
+        after = float(trial.compute_mean_reprojection_error())
+        f_after = float(next(iter(trial.cameras.values())).focal_length)
+        lo, hi = cfg.f_over_w_range
+        gain = 1.0 - after / before if before > 0 else 0.0
+        released = gain >= cfg.release_focal_gain and lo < f_after / width < hi
+        out: dict[str, Any] = {
+            "focal_release": {
+                "f_over_w_fixed": f_before / width,
+                "f_over_w_free": f_after / width,
+                "reproj_fixed_px": before,
+                "reproj_free_px": after,
+                "released": bool(released),
+            }
+        }
+        if released:
+            out["reconstruction"] = trial
+        return out
+
+    @staticmethod
+    def _pinhole_adjust(rec, verbose: bool = False) -> None:
+        """Zero the distortion of every camera and bundle-adjust with it fixed (focal length free)."""
+        import pycolmap
+
+        for cam in rec.cameras.values():
+            params = np.array(cam.params, dtype=np.float64)
+            params[list(cam.extra_params_idxs())] = 0.0
+            cam.params = params
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_extra_params = False
+        ba.print_summary = False
+        _bundle_adjust(rec, ba, verbose)
+
+
+def reconstruction_to_model(rec, n: int) -> Model:
+    """A pycolmap Reconstruction whose images are named ``{index:05d}.png`` -> ``Model``."""
+    K = np.tile(np.eye(3), (n, 1, 1))
+    T = np.tile(np.eye(4), (n, 1, 1))
+    registered = np.zeros(n, bool)
+    frame_of: dict[int, int] = {}
+    for img in rec.images.values():
+        if not img.has_pose:
+            continue
+        i = int(Path(img.name).stem)
+        frame_of[img.image_id] = i
+        registered[i] = True
+        K[i] = np.asarray(rec.cameras[img.camera_id].calibration_matrix(), dtype=np.float64)
+        T[i, :3, :] = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
+    ids = sorted(rec.points3D.keys())
+    xyz = np.zeros((len(ids), 3))
+    rgb = np.zeros((len(ids), 3), np.uint8)
+    err = np.zeros(len(ids))
+    of, op, oxy = [], [], []
+    for p, pid in enumerate(ids):
+        pt = rec.points3D[pid]
+        xyz[p], rgb[p], err[p] = pt.xyz, pt.color, max(pt.error, 0.0)
+        for el in pt.track.elements:
+            if el.image_id in frame_of:
+                of.append(frame_of[el.image_id])
+                op.append(p)
+                oxy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+    pts = SparsePoints(
+        xyz, rgb, err, np.array(of, np.int64), np.array(op, np.int64), np.array(oxy).reshape(-1, 2)
+    )
+    reproj = float(rec.compute_mean_reprojection_error()) if len(ids) else float("nan")
+    return Model(K, T, registered, pts, 0.0, reproj)
+
+
+register_backend("colmap", ColmapBackend)
