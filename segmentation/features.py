@@ -71,6 +71,7 @@ class FeatureConfig:
     residual_unit: float = 0.001  # residuals are expressed in units of this share of max(W, H)
     ransac_share: float = 0.003  # homography RANSAC threshold as a share of max(W, H)
     sem_stride: int = 8  # stride of the semantic maps computed for features
+    max_tracks: int = 3000  # at most this many tracks per window, spread evenly over the reference frame
 
 
 @dataclass
@@ -98,6 +99,23 @@ def window_starts(n: int, window: int, stride: int) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- geometry helpers
+
+
+def _spread(xy: np.ndarray, ids: np.ndarray, count: int, width: int, height: int) -> np.ndarray:
+    """About ``count`` of the tracks ``ids`` (positions xy [K, 2]), one per cell of an even grid."""
+    cell = np.sqrt(width * height / count)
+    for _ in range(8):
+        cx = np.floor(xy[:, 0] / cell).astype(np.int64)
+        cy = np.floor(xy[:, 1] / cell).astype(np.int64)
+        key = cy * (int(width / cell) + 2) + cx
+        # the track nearest to its cell centre represents the cell
+        d = (xy[:, 0] / cell - cx - 0.5) ** 2 + (xy[:, 1] / cell - cy - 0.5) ** 2
+        order = np.lexsort((d, key))
+        first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+        if len(first) <= count:
+            return np.sort(ids[first])
+        cell *= 1.05
+    return np.sort(ids[first[:count]])
 
 
 def _fit_homographies(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, thr: float) -> np.ndarray:
@@ -236,6 +254,8 @@ def window_features(
     vis_all = tracks.visible[frames]  # [T, K_all]
     keep = vis_all[ref] & (vis_all.sum(0) >= min(cfg.min_visible, nt))
     ids = np.flatnonzero(keep)
+    if len(ids) > cfg.max_tracks > 0:
+        ids = _spread(tracks.xy[frames[ref], ids], ids, cfg.max_tracks, cameras.width, cameras.height)
     xy = tracks.xy[frames][:, ids].astype(np.float64)  # [T, K, 2]
     vis = vis_all[:, ids]
     k = len(ids)

@@ -30,7 +30,7 @@ from segmentation.features import FeatureConfig, WindowFeatures, window_features
 @dataclass
 class SynthDataConfig:
     num_frames: int = 10  # frames per clip (one window)
-    grid: tuple[int, int] = (48, 27)  # ground-truth track queries in the reference frame (nx, ny)
+    grid: tuple[int, int] = (72, 40)  # ground-truth track queries in the reference frame (nx, ny)
     computed_tracks_share: float = 0.5  # clips whose tracks come from recon.tracks.compute_tracks
     estimated_depth_share: float = 0.3  # clips whose depth comes from recon.depth.estimate_depth
     degraded_depth_share: float = 0.4  # clips with degraded ground-truth depth
@@ -191,8 +191,8 @@ def noisy_tracks(
 def _mask_labels(tracks: Tracks, masks: np.ndarray, frames: np.ndarray) -> np.ndarray:
     """Majority of the GT mask at a track's visible positions in ``frames`` -> [K] bool."""
     n, h, w = masks.shape
-    xy = tracks.xy[frames]
     vis = tracks.visible[frames]
+    xy = np.nan_to_num(tracks.xy[frames])  # positions outside a track's life are NaN
     u = np.clip(np.floor(xy[..., 0]).astype(int), 0, w - 1)
     v = np.clip(np.floor(xy[..., 1]).astype(int), 0, h - 1)
     lab = masks[frames[:, None], v, u] & vis
@@ -254,6 +254,9 @@ def make_training_window(
         cams = perturb_cameras(cams, rng, cfg.rot_noise_deg, cfg.focal_noise)
     elif cam_src == "rotation_only":
         cams = rotation_only(cams)
+        if rng.random() < 0.5:  # the rotation-only fit also estimates the focal length
+            cams = perturb_cameras(cams, rng, 0.5 * cfg.rot_noise_deg, cfg.focal_noise)
+            cams.T_cam_world[:, :3, 3] = 0.0
 
     # depth
     shares = {

@@ -103,3 +103,13 @@ def test_works_without_depth_and_rejects_bad_input(scene):
         window_features(Tracks(tracks.xy[..., :1], tracks.visible), cams, depth, None, 0)
     with pytest.raises(ValueError, match="semantic"):
         window_features(tracks, cams, depth, np.zeros((3, 4, 5, 6), np.float32), 0)
+
+
+def test_dense_tracks_are_thinned_evenly(scene):
+    tracks, cams, depth, dyn = scene(n_static=3000)
+    wf = window_features(tracks, cams, depth, None, 0, FeatureConfig(max_tracks=400))
+    assert 250 < len(wf) <= 400
+    # the kept tracks cover the frame: every quadrant holds a fair share
+    p = wf.xy[:, wf.ref]
+    quads = [(p[:, 0] < cams.width / 2) & (p[:, 1] < cams.height / 2), (p[:, 0] >= cams.width / 2) & (p[:, 1] >= cams.height / 2)]
+    assert all(q.sum() > 0.1 * len(wf) for q in quads)
