@@ -7,9 +7,17 @@ configuration (``<out stem>.yaml``) and the validation figures and training curv
 (``<out stem>.json``). Generated clips are cached under ``cache`` and reused by later runs.
 """
 
+# ruff: noqa: E402
 from __future__ import annotations
 
 import argparse
+import os
+
+# one BLAS thread per process: the work is split over processes, and idle threads spinning on a
+# shared machine cost more CPU time than they save
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import resource
 import time
 from pathlib import Path

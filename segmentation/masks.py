@@ -69,6 +69,9 @@ def load_classifier(path: str | Path | None = None, device: str | torch.device |
         )
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # unpickling errors come in many types
+        raise ValueError(f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere") from e
+    try:
         net_cfg = _build(NetworkConfig, payload["network"])
         feat_cfg = _build(FeatureConfig, payload["features"])
         model = TrajectoryClassifier(net_cfg)

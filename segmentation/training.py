@@ -96,7 +96,10 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(threads: int) -> None:
+    import cv2
+
     torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
     from segmentation.backbone import load_lite0
 
     _WORKER["backbone"] = load_lite0()
@@ -238,6 +241,17 @@ def train(
     cfg: TrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], *, progress: bool = True
 ) -> tuple[TrajectoryClassifier, dict[str, Any]]:
     """Train from scratch; returns the model and a history with the validation curve."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _train(cfg, train_windows, val_windows, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(
+    cfg: TrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], progress: bool
+) -> tuple[TrajectoryClassifier, dict[str, Any]]:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 1])
     if cfg.network.sem_components != cfg.features.sem_components:
@@ -264,7 +278,7 @@ def train(
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
-        running.append(float(loss))
+        running.append(float(loss.detach()))
         if (step + 1) % 50 == 0:
             history["train_loss"].append({"step": step + 1, "loss": float(np.mean(running))})
             bar.set_postfix(loss=f"{np.mean(running):.4f}")

@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+import torch
+
+from recon.types import Tracks, Video
+from segmentation.features import FeatureConfig, WindowFeatures, video_features
+from segmentation.masks import (
+    SegmentationConfig,
+    classify_windows,
+    coarse_probabilities,
+    load_classifier,
+    save_classifier,
+    segment_video,
+    track_spacing,
+)
+from segmentation.network import NetworkConfig, TrajectoryClassifier
+
+
+def _grid_window(prob_fn, h=40, w=60, step=4):
+    ys, xs = np.mgrid[step / 2 : h : step, step / 2 : w : step]
+    xy = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32)
+    k = len(xy)
+    wf = WindowFeatures(
+        frames=np.array([0, 1]),
+        ref=1,
+        track_ids=np.arange(k),
+        xy=np.repeat(xy[:, None], 2, 1),
+        visible=np.ones((k, 2), bool),
+        traj=np.zeros((k, 2, 1), np.float32),
+        sem=np.zeros((k, 1), np.float32),
+    )
+    return wf, prob_fn(xy).astype(np.float32)
+
+
+def test_coarse_probabilities_interpolate_between_tracks():
+    # left half of the tracks dynamic (p = 1), right half static (p = 0)
+    wf, p = _grid_window(lambda xy: (xy[:, 0] < 30).astype(float))
+    out = coarse_probabilities([wf], [p], 3, 40, 60, sigma=3.0)
+    assert out.shape == (3, 40, 60) and out.dtype == np.float32
+    assert out[0, :, :20].min() > 0.95 and out[0, :, 40:].max() < 0.05
+    assert 0.2 < out[0, 20, 30] < 0.8  # the boundary is interpolated
+    assert not out[2].any()  # a frame without tracks has no evidence
+    assert ((out[0] > 0.7) == (out[1] > 0.7)).all()
+
+
+def test_coarse_probabilities_are_zero_far_from_tracks():
+    wf, p = _grid_window(lambda xy: np.ones(len(xy)))
+    keep = wf.xy[:, 0, 0] < 20
+    wf = WindowFeatures(wf.frames, wf.ref, wf.track_ids[keep], wf.xy[keep], wf.visible[keep], wf.traj[keep], wf.sem[keep])
+    out = coarse_probabilities([wf], [p[keep]], 2, 40, 60, sigma=2.0)
+    assert out[0, :, :18].min() > 0.99
+    assert out[0, :, 35:].max() == 0.0
+
+
+def test_track_spacing():
+    xy = np.stack(np.meshgrid(np.arange(0, 50, 5.0), np.arange(0, 30, 5.0)), -1).reshape(-1, 2)
+    tracks = Tracks(np.repeat(xy[None], 3, 0).astype(np.float32), np.ones((3, len(xy)), bool))
+    assert track_spacing(tracks) == pytest.approx(5.0)
+
+
+def test_weights_round_trip_and_errors(tmp_path):
+    torch.manual_seed(0)
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    path = tmp_path / "w.pt"
+    save_classifier(path, model, FeatureConfig(window=6), {"note": "test"})
+    loaded, feat_cfg, info = load_classifier(path)
+    assert feat_cfg.window == 6 and info["note"] == "test" and loaded.cfg.dim == 32
+    x = torch.randn(1, 5, 4, loaded.traj_in[0].in_features)
+    v = torch.ones(1, 5, 4, dtype=torch.bool)
+    s = torch.randn(1, 5, 16)
+    # weights are stored in half precision: outputs agree to that precision
+    assert torch.allclose(model(x, v, s), loaded(x, v, s), atol=2e-2)
+    with pytest.raises(FileNotFoundError, match="train_segmenter"):
+        load_classifier(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.pt"):
+        load_classifier(tmp_path / "bad.pt")
+
+
+def test_segment_video_end_to_end_with_a_small_model(scene):
+    tracks, cams, depth, dyn = scene(n=8)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (8, cams.height, cams.width, 3), dtype=np.uint8)
+    video = Video(frames, [f"{i}" for i in range(8)])
+    torch.manual_seed(0)
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    cfg = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
+    masks = segment_video(video, tracks, cams, depth, cfg, model=model)
+    assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
+    assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
+    assert np.all(masks.final[masks.coarse > cfg.threshold])  # refinement only adds to the coarse mask
+    with pytest.raises(ValueError, match="frames"):
+        segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
+
+
+def test_classify_windows_splits_large_windows(scene):
+    tracks, cams, depth, _ = scene()
+    wins = video_features(tracks, cams, depth, None, FeatureConfig())
+    torch.manual_seed(0)
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    whole = classify_windows(model, wins, max_tracks=100000)
+    assert whole[0].shape == (len(wins[0]),) and ((whole[0] >= 0) & (whole[0] <= 1)).all()
+    split = classify_windows(model, wins, max_tracks=50)
+    assert split[0].shape == whole[0].shape
