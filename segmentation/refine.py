@@ -230,27 +230,30 @@ class RegionSegmenter:
             edges[j][i] = edges[i][j]
 
         max_size = cfg.max_region_share * h * w
+        semn = None
+        if sem is not None:
+            semn = sem / (np.linalg.norm(sem, axis=1, keepdims=True) + 1e-8)
 
-        def dist(i: int, j: int) -> float:
-            d = float(np.linalg.norm(colour[i] - colour[j])) / cfg.colour_scale
-            if sem is not None:
-                si, sj = sem[i], sem[j]
-                cos = float(si @ sj) / (float(np.linalg.norm(si) * np.linalg.norm(sj)) + 1e-8)
-                d += cfg.semantic_weight * (1.0 - cos)
-            length, gsum = edges[i][j]
-            d += cfg.edge_weight * gsum / max(length, 1.0) / cfg.colour_scale
-            return d
+        def dists(i: int, ks: np.ndarray, length: np.ndarray, gsum: np.ndarray) -> np.ndarray:
+            """Distances between region i and its neighbours ks (vectorised)."""
+            d = np.linalg.norm(colour[ks] - colour[i], axis=1) / cfg.colour_scale
+            if semn is not None:
+                d += cfg.semantic_weight * (1.0 - semn[ks] @ semn[i])
+            return d + cfg.edge_weight * gsum / np.maximum(length, 1.0) / cfg.colour_scale
 
         # lazy heap of (distance, i, j, version of i, version of j); stale entries are skipped
-        heap = [(dist(i, j), i, j, 0, 0) for i in range(n) for j in edges[i] if i < j]
+        ei, ej = divmod(uniq, n)
+        d0 = np.linalg.norm(colour[ei] - colour[ej], axis=1) / cfg.colour_scale
+        if semn is not None:
+            d0 += cfg.semantic_weight * (1.0 - np.einsum("kc,kc->k", semn[ei], semn[ej]))
+        d0 += cfg.edge_weight * bsum / np.maximum(blen, 1.0) / cfg.colour_scale
+        heap = [(float(d), int(a), int(b), 0, 0) for d, a, b in zip(d0, ei, ej) if d <= cfg.merge_threshold]
         heapq.heapify(heap)
         parent = np.arange(n)
         alive = np.ones(n, bool)
-        version = np.zeros(n, np.int64)
+        version = [0] * n
         while heap:
             d, i, j, vi, vj = heapq.heappop(heap)
-            if d > cfg.merge_threshold:
-                break
             if not (alive[i] and alive[j]) or version[i] != vi or version[j] != vj:
                 continue
             if count[i] + count[j] > max_size:
@@ -260,6 +263,7 @@ class RegionSegmenter:
             colour[i] = (colour[i] * count[i] + colour[j] * count[j]) / tot
             if sem is not None:
                 sem[i] = (sem[i] * count[i] + sem[j] * count[j]) / tot
+                semn[i] = sem[i] / (np.linalg.norm(sem[i]) + 1e-8)
             count[i] = tot
             alive[j] = False
             parent[j] = i
@@ -274,9 +278,14 @@ class RegionSegmenter:
                     edges[i][k] = [length, gsum]
                     edges[k][i] = edges[i][k]
             version[i] += 1
-            for k in edges[i]:
-                a_, b_ = (i, k) if i < k else (k, i)
-                heapq.heappush(heap, (dist(a_, b_), a_, b_, version[a_], version[b_]))
+            if not edges[i]:
+                continue
+            ks = np.fromiter(edges[i].keys(), np.int64, len(edges[i]))
+            lg = np.array(list(edges[i].values()))
+            for k, dk in zip(ks.tolist(), dists(i, ks, lg[:, 0], lg[:, 1]).tolist()):
+                if dk <= cfg.merge_threshold:
+                    a_, b_ = (i, k) if i < k else (k, i)
+                    heapq.heappush(heap, (dk, a_, b_, version[a_], version[b_]))
         # resolve parents
         root = parent.copy()
         while True:

@@ -1,0 +1,48 @@
+"""The committed classifier weights: they load, fit the budget and classify synthetic validation clips."""
+
+import numpy as np
+import pytest
+
+from recon.synthetic import make_clip
+from recon.types import Tracks
+from segmentation.backbone import load_lite0
+from segmentation.features import WindowFeatures
+from segmentation.masks import (
+    DEFAULT_WEIGHTS,
+    classify_windows,
+    coarse_probabilities,
+    load_classifier,
+    track_spacing,
+)
+from segmentation.metrics import sequence_metrics
+from segmentation.network import count_parameters
+from segmentation.synthdata import SynthDataConfig, make_training_window
+from stillsplat.config import _build
+
+
+def test_committed_weights_load_and_fit_the_budget():
+    assert DEFAULT_WEIGHTS.is_file(), f"{DEFAULT_WEIGHTS} is missing: run apps/train_segmenter.py"
+    assert DEFAULT_WEIGHTS.stat().st_size <= 15e6
+    model, feat_cfg, info = load_classifier()
+    assert count_parameters(model) <= 3e6
+    assert "validation_pixels" in info and "train_config" in info
+
+
+@pytest.mark.slow
+def test_committed_weights_classify_synthetic_validation_clips():
+    model, feat_cfg, info = load_classifier()
+    train_cfg = info["train_config"]
+    data_cfg = _build(SynthDataConfig, train_cfg["data"])
+    backbone = load_lite0()
+    val_seed = int(train_cfg["val_seed"])
+    ious = []
+    for seed in range(val_seed, val_seed + 3):  # the first validation clips, never seen in training
+        w = make_training_window(seed, data_cfg, feat_cfg, backbone)
+        wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
+        probs = classify_windows(model, [wf])
+        clip = make_clip(seed, num_frames=data_cfg.num_frames, **data_cfg.synthetic)
+        n, h, wd = clip.video.gt_masks.shape
+        spacing = track_spacing(Tracks(w.xy.transpose(1, 0, 2), w.visible.T))
+        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * spacing) > 0.7
+        ious.append(sequence_metrics(coarse, clip.video.gt_masks)["iou"])
+    assert np.mean(ious) >= 70, ious
