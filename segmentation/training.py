@@ -60,7 +60,10 @@ def _cache_key(cfg: TrainConfig) -> str:
 
     from stillsplat.config import to_dict
 
-    text = json.dumps({"data": to_dict(cfg.data), "features": to_dict(cfg.features)}, sort_keys=True)
+    from segmentation.synthdata import available_sources
+
+    # the real-pipeline stages that exist change which geometry the windows were made from
+    text = json.dumps({"data": to_dict(cfg.data), "features": to_dict(cfg.features), "sources": available_sources()}, sort_keys=True)
     return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
