@@ -1,0 +1,67 @@
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from segmentation import benchmark
+from segmentation.benchmark import overlay, upsample_masks, write_report
+
+DAVIS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"
+
+
+def test_upsample_and_overlay():
+    m = np.zeros((2, 4, 6), bool)
+    m[:, 1:3, 2:4] = True
+    up = upsample_masks(m, 12, 8)
+    assert up.shape == (2, 8, 12) and up.dtype == bool
+    assert up[:, 3:5, 5:7].all() and not up[:, 0, 0].any()
+    frame = np.full((8, 12, 3), 100, np.uint8)
+    img = overlay(frame, up[0], None)
+    assert img.shape == frame.shape and img.dtype == np.uint8
+    assert img[4, 6, 0] > 150 and img[0, 0, 0] == 100  # tinted red inside the prediction only
+    img = overlay(frame, up[0], up[0])
+    assert (img[..., 1] == 255).any()  # the ground-truth outline is drawn
+
+
+def test_report_table(tmp_path):
+    m = {"acc": 90.0, "iou": 50.0, "pre": 60.0, "rec": 70.0}
+    res = {
+        "sequences": {"a": {"frames": 5, "coarse": m, "refined": m, "baseline": m, "masks_cpu_s_per_50": 12.0}},
+        "mean": {"coarse": m, "refined": m, "baseline": m},
+        "masks_cpu_s_per_50_mean": 12.0,
+        "geometry_note": "test",
+        "overlays": ["overlays/a_00000.jpg"],
+    }
+    write_report(tmp_path / "report.md", res)
+    text = (tmp_path / "report.md").read_text()
+    assert "| a | 5 | 90.0 | 50.0 | 60.0 | 70.0 |" in text and "**mean**" in text and "a_00000.jpg" in text
+
+
+def test_arguments_and_bad_root(tmp_path):
+    p = argparse.ArgumentParser()
+    benchmark.add_arguments(p)
+    args = p.parse_args(["--davis-root", str(tmp_path), "--out", str(tmp_path / "o")])
+    with pytest.raises(SystemExit, match="JPEGImages"):
+        benchmark.run(args)
+
+
+@pytest.mark.davis
+@pytest.mark.slow
+def test_benchmark_runs_on_a_short_davis_clip(tmp_path):
+    if not (DAVIS / "JPEGImages" / "480p" / "car-shadow").is_dir():
+        pytest.skip(f"DAVIS not found at {DAVIS}")
+    p = argparse.ArgumentParser()
+    benchmark.add_arguments(p)
+    out = tmp_path / "masks"
+    args = p.parse_args(["--davis-root", str(DAVIS), "--sequences", "car-shadow", "--out", str(out), "--quiet",
+                         "--set", "max_frames=8", "--set", "overlays=1"])
+    benchmark.run(args)
+    res = json.loads((out / "results.json").read_text())
+    for kind in ("coarse", "refined", "baseline"):
+        m = res["mean"][kind]
+        assert set(m) == {"acc", "iou", "pre", "rec"} and all(0 <= v <= 100 for v in m.values())
+    seq = res["sequences"]["car-shadow"]
+    assert seq["frames"] == 8 and seq["refined"]["iou"] > 20  # the car is found
+    assert (out / "report.md").is_file() and (out / res["overlays"][0]).is_file()
