@@ -120,6 +120,14 @@ def track_spacing(tracks: Tracks) -> float:
     return float(np.median(np.concatenate(dists))) if dists else 8.0
 
 
+def window_spacing(windows: list[WindowFeatures]) -> float:
+    """Median nearest-neighbour distance of the classified tracks in their reference frames (pixels)."""
+    from scipy.spatial import cKDTree
+
+    dists = [cKDTree(w.xy[:, w.ref]).query(w.xy[:, w.ref], k=2)[0][:, 1] for w in windows if len(w) >= 2]
+    return float(np.median(np.concatenate(dists))) if dists else 8.0
+
+
 def coarse_probabilities(
     windows: list[WindowFeatures],
     probs: list[np.ndarray],
@@ -184,7 +192,7 @@ def segment_video(
     sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=cfg.progress)
-    spacing = track_spacing(tracks)
+    spacing = window_spacing(windows)  # after thinning, not of all tracks
     coarse = coarse_probabilities(windows, probs, n, H, W, sigma=cfg.splat_sigma * spacing, min_weight=cfg.min_weight)
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)

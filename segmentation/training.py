@@ -58,9 +58,8 @@ def _cache_key(cfg: TrainConfig) -> str:
     """Folder name that changes whenever the data or feature settings change."""
     import hashlib
 
-    from stillsplat.config import to_dict
-
     from segmentation.synthdata import available_sources
+    from stillsplat.config import to_dict
 
     # the real-pipeline stages that exist change which geometry the windows were made from
     text = json.dumps({"data": to_dict(cfg.data), "features": to_dict(cfg.features), "sources": available_sources()}, sort_keys=True)
@@ -312,9 +311,8 @@ def pixel_validation(
 ) -> dict[str, Any]:
     """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips."""
     from recon.synthetic import make_clip
-    from recon.types import Tracks
     from segmentation.features import WindowFeatures
-    from segmentation.masks import classify_windows, coarse_probabilities, track_spacing
+    from segmentation.masks import classify_windows, coarse_probabilities, window_spacing
     from segmentation.metrics import mean_metrics, sequence_metrics
     from segmentation.refine import RefineConfig, RegionSegmenter, refine_masks
 
@@ -332,7 +330,7 @@ def pixel_validation(
         wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
         probs = classify_windows(model, [wf])
         n, h, wd = clip.video.gt_masks.shape
-        spacing = track_spacing(Tracks(w.xy.transpose(1, 0, 2), w.visible.T))
+        spacing = window_spacing([wf])
         coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * spacing) > cfg.threshold
         gt = clip.video.gt_masks
         coarse_m[seed] = sequence_metrics(coarse, gt)

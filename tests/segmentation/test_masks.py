@@ -12,6 +12,7 @@ from segmentation.masks import (
     save_classifier,
     segment_video,
     track_spacing,
+    window_spacing,
 )
 from segmentation.network import NetworkConfig, TrajectoryClassifier
 
@@ -56,6 +57,8 @@ def test_track_spacing():
     xy = np.stack(np.meshgrid(np.arange(0, 50, 5.0), np.arange(0, 30, 5.0)), -1).reshape(-1, 2)
     tracks = Tracks(np.repeat(xy[None], 3, 0).astype(np.float32), np.ones((3, len(xy)), bool))
     assert track_spacing(tracks) == pytest.approx(5.0)
+    wf, _ = _grid_window(lambda p: np.zeros(len(p)), step=4)
+    assert window_spacing([wf]) == pytest.approx(4.0)
 
 
 def test_weights_round_trip_and_errors(tmp_path):

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from recon.synthetic import make_clip
-from recon.types import Tracks
 from segmentation.backbone import load_lite0
 from segmentation.features import WindowFeatures
 from segmentation.masks import (
@@ -12,7 +11,7 @@ from segmentation.masks import (
     classify_windows,
     coarse_probabilities,
     load_classifier,
-    track_spacing,
+    window_spacing,
 )
 from segmentation.metrics import sequence_metrics
 from segmentation.network import count_parameters
@@ -42,7 +41,7 @@ def test_committed_weights_classify_synthetic_validation_clips():
         probs = classify_windows(model, [wf])
         clip = make_clip(seed, num_frames=data_cfg.num_frames, **data_cfg.synthetic)
         n, h, wd = clip.video.gt_masks.shape
-        spacing = track_spacing(Tracks(w.xy.transpose(1, 0, 2), w.visible.T))
+        spacing = window_spacing([wf])
         coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * spacing) > 0.7
         ious.append(sequence_metrics(coarse, clip.video.gt_masks)["iou"])
     assert np.mean(ious) >= 70, ious
