@@ -54,6 +54,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # ----------------------------------------------------------------------------- geometry
 
 
+def _cached(path: Path, key: str, times: dict[str, float], load, compute, save):
+    """``load(path)`` when the file exists, else ``compute()`` (timed into ``times[key]``) and ``save``."""
+    if path.exists():
+        return load(path)
+    t0 = time.process_time()
+    value = compute()
+    times[key] = time.process_time() - t0
+    save(path, value)
+    return value
+
+
+def _load_npz(path: Path, cls, *names: str):
+    with np.load(path) as z:
+        return cls(*(z[n] for n in names))
+
+
 def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[str, float]]:
     """Tracks, cameras and depth of a video, computed once and cached in ``folder``."""
     from recon.sfm import estimate_cameras
@@ -62,38 +78,28 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
 
     times: dict[str, float] = {}
     folder.mkdir(parents=True, exist_ok=True)
-    tp = folder / "tracks.npz"
-    if tp.exists():
-        with np.load(tp) as z:
-            tracks = Tracks(z["xy"], z["visible"])
-    else:
-        t0 = time.process_time()
-        tracks = compute_tracks(video.frames, progress=progress)
-        times["tracks_cpu_s"] = time.process_time() - t0
-        atomic_save_npz(tp, xy=tracks.xy, visible=tracks.visible)
-    cp = folder / "cameras.json"
-    if cp.exists():
-        cameras = Cameras.load(cp)
-    else:
-        t0 = time.process_time()
-        cameras, _ = estimate_cameras(video, progress=progress)
-        times["cameras_cpu_s"] = time.process_time() - t0
-        cameras.save(cp)
-    depth = None
+    tracks = _cached(
+        folder / "tracks.npz", "tracks_cpu_s", times,
+        lambda p: _load_npz(p, Tracks, "xy", "visible"),
+        lambda: compute_tracks(video.frames, progress=progress),
+        lambda p, t: atomic_save_npz(p, xy=t.xy, visible=t.visible),
+    )
+    cameras = _cached(
+        folder / "cameras.json", "cameras_cpu_s", times,
+        Cameras.load,
+        lambda: estimate_cameras(video, progress=progress)[0],
+        lambda p, c: c.save(p),
+    )
     try:
         from recon.depth import estimate_depth
-    except ImportError:
-        estimate_depth = None
-    if estimate_depth is not None:
-        dp = folder / "depth.npz"
-        if dp.exists():
-            with np.load(dp) as z:
-                depth = Depth(z["depth"], z["confidence"])
-        else:
-            t0 = time.process_time()
-            depth = estimate_depth(video.frames, cameras, None)
-            times["depth_cpu_s"] = time.process_time() - t0
-            atomic_save_npz(dp, depth=depth.depth, confidence=depth.confidence)
+    except ImportError:  # the depth stage is optional for the features
+        return tracks, cameras, None, times
+    depth = _cached(
+        folder / "depth.npz", "depth_cpu_s", times,
+        lambda p: _load_npz(p, Depth, "depth", "confidence"),
+        lambda: estimate_depth(video.frames, cameras, None),
+        lambda p, d: atomic_save_npz(p, depth=d.depth, confidence=d.confidence),
+    )
     return tracks, cameras, depth, times
 
 
