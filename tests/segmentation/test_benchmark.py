@@ -1,5 +1,6 @@
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 from segmentation import benchmark
 from segmentation.benchmark import overlay, upsample_masks, write_report
 
-DAVIS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"
+DAVIS = Path(os.environ.get("DAVIS_ROOT", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"))
 
 
 def test_upsample_and_overlay():
