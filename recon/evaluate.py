@@ -94,3 +94,46 @@ def depth_abs_rel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = N
     p, g = pred[ok], gt[ok]
     s = np.median(g / p)
     return float(np.mean(np.abs(s * p - g) / g))
+
+
+def camera_errors(pred, gt) -> dict[str, float]:
+    """Rotation, focal-length and translation-direction errors of estimated cameras.
+
+    pred, gt: ``Cameras`` of the same N frames. Rotations are compared relative to the first frame
+    (R_i R_0^T), which removes the arbitrary world frame of either; translation directions are the
+    camera-centre displacements from frame 0 expressed in camera 0 (scale-free; skipped where the
+    ground-truth camera barely moved). Returns median / max rotation error (degrees), median
+    relative focal error |f - f_gt| / f_gt, and median translation-direction error (degrees).
+    """
+    if len(pred) != len(gt):
+        raise ValueError(f"camera_errors: {len(pred)} estimated vs {len(gt)} ground-truth cameras")
+    Rp, Rg = pred.T_cam_world[:, :3, :3], gt.T_cam_world[:, :3, :3]
+    rel_p = Rp @ Rp[0].T
+    rel_g = Rg @ Rg[0].T
+    d = np.einsum("nij,nkj->nik", rel_p, rel_g)  # rel_p rel_g^T
+    cos = np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    rot = np.degrees(np.arccos(cos))
+    fp = pred.K[:, [0, 1], [0, 1]].mean(1) * (gt.width / pred.width)
+    fg = gt.K[:, [0, 1], [0, 1]].mean(1)
+    focal = np.abs(fp - fg) / fg
+
+    def centres_in_cam0(c) -> np.ndarray:  # [N, 3] centre of camera i in camera 0's frame
+        Twc = np.linalg.inv(c.T_cam_world)
+        return np.einsum("ij,nj->ni", c.T_cam_world[0], Twc[:, :, 3])[:, :3]
+
+    cp, cg = centres_in_cam0(pred), centres_in_cam0(gt)
+    ng, npd = np.linalg.norm(cg, axis=1), np.linalg.norm(cp, axis=1)
+    moved = ng > 1e-3 * max(ng.max(), 1e-12)
+    moved[0] = False
+    ok = moved & (npd > 0)
+    if ok.any():
+        cosd = np.einsum("ij,ij->i", cp[ok], cg[ok]) / (npd[ok] * ng[ok])
+        tdir = float(np.median(np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0)))))
+    else:
+        tdir = float("nan")
+    return {
+        "rot_err_deg_median": float(np.median(rot[1:])) if len(rot) > 1 else 0.0,
+        "rot_err_deg_max": float(rot.max()),
+        "focal_err_rel": float(np.median(focal)),
+        "tdir_err_deg_median": tdir,
+    }

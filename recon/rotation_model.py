@@ -21,6 +21,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
+from recon.focal import focal_from_homographies
 from recon.pose_checks import FlowMatchConfig, border_band, flow_matches
 
 
@@ -49,39 +50,6 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     if np.linalg.det(R) < 0:
         R = U @ np.diag([1, 1, -1]) @ Vt
     return R
-
-
-def _orthogonality_cost(Hs: list[np.ndarray], f: float, w: int, h: int) -> float:
-    K = _K(f, w, h)
-    Ki = np.linalg.inv(K)
-    cost = 0.0
-    for H in Hs:
-        M = Ki @ H @ K
-        d = np.linalg.det(M)
-        if d <= 0:
-            cost += 1.0
-            continue
-        M = M / np.cbrt(d)
-        cost += float(np.sum((M.T @ M - np.eye(3)) ** 2))
-    return cost
-
-
-def estimate_focal_from_homographies(
-    Hs: list[np.ndarray], w: int, h: int, frange: tuple[float, float]
-) -> float:
-    """Focal length (pixels) that makes ``K^-1 H K`` closest to rotations (principal point at the centre)."""
-    s = max(w, h)
-    grid = np.geomspace(frange[0] * s, frange[1] * s, 60)
-    costs = [_orthogonality_cost(Hs, f, w, h) for f in grid]
-    i = int(np.argmin(costs))
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    for _ in range(30):  # golden-section refinement on the bracket
-        m1, m2 = lo + 0.382 * (hi - lo), lo + 0.618 * (hi - lo)
-        if _orthogonality_cost(Hs, m1, w, h) < _orthogonality_cost(Hs, m2, w, h):
-            hi = m2
-        else:
-            lo = m1
-    return 0.5 * (lo + hi)
 
 
 def _project(K: np.ndarray, R_rel: np.ndarray, rays: np.ndarray) -> np.ndarray:
@@ -171,7 +139,7 @@ def fit_rotation_model(
     if estimate_f:
         long_pairs = [H for (a, b), H in Hs.items() if b - a == max(cfg.gaps)] or list(Hs.values())
         spread = [chain[k] for k in np.linspace(1, n - 1, min(8, n - 1)).round().astype(int)]
-        f0 = estimate_focal_from_homographies(long_pairs + spread, w, h, cfg.focal_range)
+        f0 = focal_from_homographies(long_pairs + spread, w, h, cfg.focal_range)
     info["focal_source"] = (
         "given"
         if focal

@@ -8,8 +8,11 @@ order until one passes the acceptance checks:
 
 1. ``incremental``  incremental mapping, one shared camera with free focal length (a few seeds:
    the mapper is randomised and sometimes fails on a clip it usually solves);
-2. ``fixed_focal``  the same with the focal length fixed (``fixed_focal`` px, else 1.2 max(W, H)):
-   rescues pure pans, on which self-calibration runs away;
+2. ``fixed_focal``  the same with the focal length fixed (``fixed_focal`` px, else the focal
+   length that makes the fundamental matrices of the verified image pairs closest to essential
+   matrices, else 1.2 max(W, H)), released in a final adjustment only when the data clearly
+   prefer another value: rescues pure pans, on which self-calibration runs away, without
+   forcing a wrong focal length on wide-angle clips;
 3. ``global``       global mapping (GLOMAP, bundled as ``pycolmap.global_mapping``);
 4. ``rotation_only`` a rotation-only model (``recon.rotation_model``) for static cameras and pure
    pans: rotations from homographies, a focal length from them when the pan is wide enough, and
@@ -62,11 +65,12 @@ class CameraConfig:
     backend: str = "colmap"  # a name registered with register_backend
     paths: tuple[str, ...] = PATHS  # mapping paths tried in order (subset of PATHS)
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP model of the shared camera while mapping
-    fixed_focal: float = 0.0  # focal length in pixels for the fixed_focal path (0 = 1.2 max(W, H))
-    release_focal_gain: float = (
-        0.1  # fixed_focal: free the focal length when that cuts the error by 10%
-    )
+    fixed_focal: float = 0.0  # known focal length in pixels (0 = estimate it; see fixed_focal path)
+    release_focal_gain: float = 0.1  # fixed_focal: free the focal when that cuts the error 10%
+    focal_min_pairs: int = 10  # general image pairs needed to estimate the focal from F matrices
+    focal_min_inliers: int = 30
     max_features: int = 4096  # SIFT features per image
+    sift_peak_threshold: float = 0.0067  # SIFT contrast threshold (COLMAP's default is 0.0067)
     overlap: int = 10  # sequential matching: each frame is matched with this many next frames
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
@@ -203,13 +207,16 @@ def interpolate_poses(T: np.ndarray, registered: np.ndarray) -> np.ndarray:  # [
     return out
 
 
-def normalize_gauge(T: np.ndarray, points: SparsePoints) -> tuple[np.ndarray, SparsePoints, float]:
-    """World = first camera; scale so that the median depth of the points (over the cameras) is 1."""
+def normalize_gauge(
+    T: np.ndarray, points: SparsePoints, rescale: bool = True
+) -> tuple[np.ndarray, SparsePoints, float]:
+    """World = first camera; scale (when ``rescale``) so that the median depth of the points
+    (over the cameras) is 1."""
     T0_inv = np.linalg.inv(T[0])
     T_new = T @ T0_inv
     xyz = points.xyz @ T[0, :3, :3].T + T[0, :3, 3]
     scale = 1.0
-    if len(xyz):
+    if rescale and len(xyz):
         z = np.concatenate(
             [xyz @ Ti[:3, :3].T[:, 2] + Ti[2, 3] for Ti in T_new[:: max(1, len(T) // 10)]]
         )
@@ -328,10 +335,11 @@ def finish(model: Model, video: Video, path: str, info: dict) -> tuple[Cameras, 
     K = model.K.copy()
     if interp:  # unregistered frames take the shared (median) intrinsics
         K[~model.registered] = np.median(model.K[model.registered], axis=0)
-    T, pts, scale = normalize_gauge(T, model.points)
-    info.update(
-        {"path": path, "interpolated": interp, "world": "first camera; median point depth = 1"}
-    )
+    # no translation on the rotation-only path: keep the far shell at its configured radius
+    rescale = path != "rotation_only"
+    T, pts, scale = normalize_gauge(T, model.points, rescale)
+    world = "first camera" + ("; median point depth = 1" if rescale else "; cameras at the origin")
+    info.update({"path": path, "interpolated": interp, "world": world})
     return Cameras(K, T, video.width, video.height, list(video.names), info), pts
 
 
@@ -402,6 +410,10 @@ class ColmapBackend:
         with _quiet_colmap(cfg.verbose):
             if colmap_paths:
                 self._features(video, cfg, masks, workdir)
+                guess = self._focal_guess(workdir / "database.db", video, cfg)
+                info["focal_guess"] = guess
+                # start every mapping from this focal length (COLMAP's own start is the prior)
+                self._set_fixed_focal(workdir / "database.db", cfg.fixed_focal or guess["focal_px"])
             for path in colmap_paths:
                 seeds = range(cfg.incremental_seeds) if path == "incremental" else range(1)
                 for k in seeds:
@@ -516,6 +528,7 @@ class ColmapBackend:
         ext.use_gpu = False
         ext.num_threads = cfg.num_threads
         ext.sift.max_num_features = cfg.max_features
+        ext.sift.peak_threshold = cfg.sift_peak_threshold
         pycolmap.extract_features(
             str(db),
             str(img_dir),
@@ -532,6 +545,39 @@ class ColmapBackend:
         pycolmap.match_sequential(
             str(db), matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+
+    def _focal_guess(self, db_path: Path, video: Video, cfg: CameraConfig) -> dict[str, Any]:
+        """Focal length from the fundamental matrices of the verified general (non-planar,
+        non-panoramic) pairs; the prior 1.2 max(W, H) when there are too few of them."""
+        import pycolmap
+
+        from recon.focal import focal_from_fundamentals
+
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            _, geometries = db.read_two_view_geometries()
+        finally:
+            db.close()
+        general = {
+            int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED),
+            int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED),
+        }
+        Fs = [
+            g.F
+            for g in geometries
+            if g.F is not None
+            and int(g.config) in general
+            and len(g.inlier_matches) >= cfg.focal_min_inliers
+        ]
+        prior = 1.2 * max(video.width, video.height)
+        out: dict[str, Any] = {"general_pairs": len(Fs), "pairs": len(geometries)}
+        if len(Fs) >= cfg.focal_min_pairs:
+            f = focal_from_fundamentals(Fs, video.width, video.height, cfg.rotation.focal_range)
+            out.update({"focal_px": f, "source": "fundamental matrices"})
+        else:
+            out.update({"focal_px": prior, "source": "prior 1.2 max(W, H) (too few general pairs)"})
+        out["f_over_w"] = out["focal_px"] / video.width
+        return out
 
     def _set_fixed_focal(self, db_path: Path, focal: float) -> None:
         import pycolmap
@@ -557,8 +603,6 @@ class ColmapBackend:
         out = wd / f"sparse_{path}_{seed}"
         out.mkdir(parents=True, exist_ok=True)
         fixed = path == "fixed_focal"
-        if fixed:
-            self._set_fixed_focal(db, cfg.fixed_focal or 1.2 * max(video.width, video.height))
         if path in ("incremental", "fixed_focal"):
             opts = pycolmap.IncrementalPipelineOptions()
             opts.multiple_models = False
@@ -590,7 +634,12 @@ class ColmapBackend:
         ):
             self._pinhole_adjust(rec, cfg.verbose)
         notes: dict[str, Any] = {}
-        if fixed and cfg.release_focal_gain > 0 and rec.num_reg_images() >= 2 and rec.num_points3D() >= 50:
+        if (
+            fixed
+            and cfg.release_focal_gain > 0
+            and rec.num_reg_images() >= 2
+            and rec.num_points3D() >= 50
+        ):
             notes = self._release_focal(rec, video.width, cfg)
             rec = notes.pop("reconstruction", rec)
         model = reconstruction_to_model(rec, len(video))

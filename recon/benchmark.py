@@ -1,0 +1,338 @@
+"""``python apps/benchmark.py cameras --davis-root ROOT [--sequences a,b] --out DIR``
+
+For every DAVIS sequence: which camera path was taken, how many frames registered, points,
+reprojection error, f/W and CPU seconds (no masks unless ``--masks gt``). On synthetic clips with
+ground truth: rotation and focal-length error of the cameras, track end-point error and (when the
+depth stage is available) depth abs-rel. Plus the CPU time of the whole geometry stage (tracks +
+cameras + depth) on one 50-frame 427x240 clip. Writes ``DIR/results.json`` and ``DIR/report.md``;
+results are rewritten after every sequence, so an interrupted run keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stillsplat.io import atomic_write_json, atomic_write_text
+
+SYNTHETIC_MOTIONS = ("sideways", "orbit", "forward", "pan")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--davis-root",
+        default=os.environ.get("DAVIS_ROOT"),
+        help="DAVIS root (default: $DAVIS_ROOT)",
+    )
+    p.add_argument("--sequences", default="", help="comma-separated sequence names (default: all)")
+    p.add_argument("--out", required=True, help="output folder for results.json and report.md")
+    p.add_argument(
+        "--max-frames", type=int, default=50, help="frames per sequence (0 = all; default 50)"
+    )
+    p.add_argument("--width", type=int, default=427, help="working width in pixels (default 427)")
+    p.add_argument(
+        "--masks",
+        choices=("none", "gt"),
+        default="none",
+        help="pass GT masks to feature extraction",
+    )
+    p.add_argument(
+        "--synthetic", type=int, default=2, help="synthetic clips per camera motion (0 = skip)"
+    )
+    p.add_argument("--synthetic-frames", type=int, default=16, help="frames per synthetic clip")
+    p.add_argument(
+        "--timing-frames",
+        type=int,
+        default=50,
+        help="frames of the geometry timing clip (0 = skip)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="COLMAP threads (default 1; CPU seconds are reported)",
+    )
+    p.add_argument("--workdir", default=None, help="keep COLMAP databases and models here")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _round(x: Any) -> Any:
+    if isinstance(x, float):
+        return round(x, 4) if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _round(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_round(v) for v in x]
+    return x
+
+
+def run_sequence(root: str, name: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Cameras for one DAVIS sequence; the summary row of results.json."""
+    from recon.io import load_scene
+    from recon.sfm import CameraConfig, estimate_cameras
+
+    scene = load_scene(root, sequence=name, max_frames=args.max_frames, width=args.width)
+    video = scene.video
+    masks = video.gt_masks if args.masks == "gt" else None
+    workdir = Path(args.workdir) / name if args.workdir else None
+    t0 = time.process_time()
+    cams, pts = estimate_cameras(
+        video, CameraConfig(num_threads=args.threads), masks=masks, workdir=workdir
+    )
+    cpu = time.process_time() - t0
+    info = cams.info
+    poses_finite = bool(np.isfinite(cams.T_cam_world).all() and np.isfinite(cams.K).all())
+    return {
+        "path": info["path"],
+        "registered": int(info.get("registered", 0)),
+        "frames": len(video),
+        "points": int(len(pts)),
+        "reproj_px": float(info.get("reproj_px", float("nan"))),
+        "f_over_w": float(cams.K[0, 0, 0] / cams.width),
+        "cpu_s": cpu,
+        "every_frame_posed": poses_finite and len(cams) == len(video),
+        "interpolated": len(info.get("interpolated", [])),
+        "static_frac": info.get("static_frac"),
+        "reliable": info.get("reliable", True),
+        "reason": info.get("reason", ""),
+        "attempts": [
+            {
+                k: a.get(k)
+                for k in (
+                    "path",
+                    "seed",
+                    "registered",
+                    "points",
+                    "reproj_px",
+                    "f_over_w",
+                    "static_frac",
+                    "passed",
+                    "reasons",
+                    "cpu_s",
+                )
+            }
+            for a in info.get("attempts", [])
+        ],
+    }
+
+
+def _depth_stage():
+    try:
+        from recon.depth import estimate_depth
+    except ImportError:
+        return None
+    return estimate_depth
+
+
+def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
+    """Camera, track and depth errors on synthetic clips with ground truth."""
+    from recon.evaluate import camera_errors, depth_abs_rel, track_epe
+    from recon.sfm import CameraConfig, estimate_cameras
+    from recon.synthetic import make_clip
+    from recon.tracks import TrackConfig, compute_tracks
+
+    estimate_depth = _depth_stage()
+    rows = []
+    for motion in SYNTHETIC_MOTIONS:
+        for seed in range(args.synthetic):
+            clip = make_clip(seed, camera_motion=motion, num_frames=args.synthetic_frames)
+            row: dict[str, Any] = {
+                "seed": seed,
+                "motion": motion,
+                "dynamic_frac": float(clip.video.gt_masks.mean()),
+            }
+            for label, masks in (("none", None), ("gt", clip.video.gt_masks)):
+                t0 = time.process_time()
+                cams, _ = estimate_cameras(
+                    clip.video, CameraConfig(num_threads=args.threads, min_points=300), masks=masks
+                )
+                err = camera_errors(cams, clip.cameras)
+                row[f"masks_{label}"] = {
+                    "path": cams.info["path"],
+                    **err,
+                    "cpu_s": time.process_time() - t0,
+                }
+            # tracks on the ground-truth query grid, EPE of the static ones
+            tracks = compute_tracks(clip.video.frames, TrackConfig(grid=(40, 24)))
+            row["track_epe_px"] = _track_epe_vs_gt(tracks, clip, track_epe)
+            if estimate_depth is not None:
+                depth = estimate_depth(clip.video.frames, clip.cameras)
+                pred = getattr(depth, "depth", depth)
+                row["depth_abs_rel"] = depth_abs_rel(pred, clip.depth, ~clip.video.gt_masks)
+            rows.append(row)
+    summary: dict[str, Any] = {}
+    for label in ("none", "gt"):
+        rot = [r[f"masks_{label}"]["rot_err_deg_median"] for r in rows]
+        foc = [r[f"masks_{label}"]["focal_err_rel"] for r in rows]
+        summary[f"masks_{label}"] = {
+            "rot_err_deg_median": float(np.median(rot)) if rot else None,
+            "focal_err_rel_median": float(np.median(foc)) if foc else None,
+            "clips_rot_le_1deg": int(sum(r <= 1.0 for r in rot)),
+            "clips_focal_le_5pct": int(sum(f <= 0.05 for f in foc)),
+        }
+    epe = [r["track_epe_px"] for r in rows if r.get("track_epe_px") is not None]
+    summary["track_epe_px_median"] = float(np.median(epe)) if epe else None
+    dep = [r["depth_abs_rel"] for r in rows if "depth_abs_rel" in r]
+    summary["depth_abs_rel_median"] = float(np.median(dep)) if dep else "depth stage not available"
+    return {"clips": rows, "summary": summary}
+
+
+def _track_epe_vs_gt(tracks, clip, track_epe) -> float | None:
+    """EPE of predicted tracks started at the ground-truth query grid (static tracks only)."""
+    from recon.types import Tracks
+
+    gt = clip.tracks
+    q = gt.xy[0]
+    # match every ground-truth query to the predicted track that starts closest to it in frame 0
+    start = tracks.xy[0]
+    ok = tracks.visible[0]
+    if not ok.any():
+        return None
+    idx = np.flatnonzero(ok)
+    d = np.linalg.norm(start[idx][None] - q[:, None], axis=2)
+    best = idx[np.argmin(d, axis=1)]
+    close = d.min(axis=1) < 0.5
+    pred = Tracks(tracks.xy[:, best], tracks.visible[:, best] & close[None])
+    return track_epe(pred, gt, ~clip.track_dynamic)
+
+
+def run_timing(args: argparse.Namespace) -> dict[str, Any]:
+    """CPU seconds of tracks + cameras + depth for one synthetic clip of ``timing_frames`` at 427x240."""
+    from recon.sfm import CameraConfig, estimate_cameras
+    from recon.synthetic import make_clip
+    from recon.tracks import compute_tracks
+
+    clip = make_clip(
+        0, camera_motion="sideways", num_frames=args.timing_frames, width=427, height=240
+    )
+    out: dict[str, Any] = {"frames": args.timing_frames, "size": "427x240"}
+    t0 = time.process_time()
+    compute_tracks(clip.video.frames)
+    out["tracks_cpu_s"] = time.process_time() - t0
+    t0 = time.process_time()
+    cams, _ = estimate_cameras(clip.video, CameraConfig(num_threads=args.threads))
+    out["cameras_cpu_s"] = time.process_time() - t0
+    out["cameras_path"] = cams.info["path"]
+    estimate_depth = _depth_stage()
+    if estimate_depth is not None:
+        t0 = time.process_time()
+        estimate_depth(clip.video.frames, cams)
+        out["depth_cpu_s"] = time.process_time() - t0
+    else:
+        out["depth_cpu_s"] = None
+        out["note"] = "depth stage not available in this version: total excludes it"
+    out["total_cpu_s"] = sum(v for k, v in out.items() if k.endswith("_cpu_s") and v is not None)
+    return out
+
+
+def write_report(results: dict[str, Any], out: Path) -> None:
+    lines = ["# Camera benchmark", ""]
+    s = results.get("settings", {})
+    lines.append(
+        f"DAVIS root `{s.get('davis_root')}`, {s.get('max_frames')} frames per sequence at width "
+        f"{s.get('width')}, masks: {s.get('masks')}. CPU seconds are process time."
+    )
+    lines += [
+        "",
+        "| sequence | path | registered | frames | points | reproj px | f/W | static frac | CPU s | note |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.get("sequences", {}).items():
+        if "error" in r:
+            lines.append(f"| {name} | ERROR | | | | | | | | {r['error'][:80]} |")
+            continue
+        sf = r.get("static_frac")
+        note = r.get("reason", "")
+        if r.get("interpolated"):
+            note += f"; {r['interpolated']} pose(s) interpolated"
+        if not r.get("reliable", True):
+            note += "; UNRELIABLE"
+        lines.append(
+            f"| {name} | {r['path']} | {r['registered']} | {r['frames']} | {r['points']} | "
+            f"{r['reproj_px']:.3f} | {r['f_over_w']:.3f} | {'' if sf is None else f'{sf:.2f}'} | {r['cpu_s']:.1f} | {note} |"
+        )
+    syn = results.get("synthetic")
+    if syn:
+        lines += ["", "## Synthetic clips (ground truth)", ""]
+        lines += [
+            "| motion | seed | dyn frac | path (no masks) | rot ° | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in syn["clips"]:
+            a, b = r["masks_none"], r["masks_gt"]
+            lines.append(
+                f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | "
+                f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | {b['focal_err_rel']:.3f} | "
+                f"{_fmt(r.get('track_epe_px'))} | {_fmt(r.get('depth_abs_rel'))} |"
+            )
+        lines += ["", f"Summary: `{syn['summary']}`"]
+    t = results.get("timing")
+    if t:
+        lines += ["", "## Geometry CPU time", "", f"`{t}`"]
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _fmt(x: Any) -> str:
+    return f"{x:.3f}" if isinstance(x, float) and np.isfinite(x) else ("" if x is None else str(x))
+
+
+def run(args: argparse.Namespace) -> None:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {
+        "settings": {
+            "davis_root": args.davis_root,
+            "max_frames": args.max_frames,
+            "width": args.width,
+            "masks": args.masks,
+            "threads": args.threads,
+        },
+        "sequences": {},
+    }
+
+    def save() -> None:
+        atomic_write_json(out / "results.json", _round(results))
+        write_report(results, out)
+
+    if args.davis_root:
+        seq_dir = Path(args.davis_root) / "JPEGImages" / "480p"
+        if not seq_dir.is_dir():
+            raise SystemExit(
+                f"{seq_dir} does not exist: --davis-root must hold JPEGImages/480p/<sequence>"
+            )
+        names = [s for s in args.sequences.split(",") if s] or sorted(
+            p.name for p in seq_dir.iterdir() if p.is_dir()
+        )
+        for name in names:
+            if not args.quiet:
+                print(f"[cameras] {name} ...", flush=True)
+            try:
+                results["sequences"][name] = run_sequence(args.davis_root, name, args)
+            except Exception as e:  # a crash on one sequence is a result too; keep going
+                results["sequences"][name] = {
+                    "error": f"{type(e).__name__}: {e}",
+                    "traceback": traceback.format_exc(),
+                }
+            if not args.quiet:
+                r = results["sequences"][name]
+                print(
+                    f"[cameras] {name}: {r.get('path', 'ERROR')} {r.get('registered', '')}/{r.get('frames', '')} cpu {r.get('cpu_s', 0):.0f}s",
+                    flush=True,
+                )
+            save()
+    elif not args.quiet:
+        print("[cameras] no --davis-root and no $DAVIS_ROOT: DAVIS part skipped")
+    if args.synthetic:
+        results["synthetic"] = run_synthetic(args)
+        save()
+    if args.timing_frames:
+        results["timing"] = run_timing(args)
+    save()
+    if not args.quiet:
+        print(f"[cameras] wrote {out / 'results.json'} and {out / 'report.md'}")

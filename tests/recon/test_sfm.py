@@ -1,0 +1,130 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from recon.evaluate import camera_errors
+from recon.sfm import (
+    CameraConfig,
+    estimate_cameras,
+    interpolate_poses,
+    normalize_gauge,
+    register_backend,
+)
+from recon.types import Cameras, SparsePoints, Video
+from tests.recon.panclip import pan_clip
+
+
+def _poses(n, rng):
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        T[i, :3, :3] = Rotation.from_rotvec([0.02 * i, -0.03 * i, 0.01 * i]).as_matrix()
+        T[i, :3, 3] = [0.1 * i, 0.02 * i, -0.05 * i] + 0.01 * rng.normal(size=3)
+    return T
+
+
+def test_interpolate_poses_fills_gaps_and_holds_ends():
+    T = _poses(6, np.random.default_rng(0))
+    reg = np.array([False, True, True, False, True, False])
+    out = interpolate_poses(T, reg)
+    assert np.allclose(out[reg], T[reg])
+    assert np.allclose(out[0], T[1]) and np.allclose(out[5], T[4])
+    # frame 3 halfway between 2 and 4: rotation slerp midpoint, centre midpoint
+    R_mid = Rotation.from_matrix(out[3, :3, :3])
+    r2, r4 = Rotation.from_matrix(T[2, :3, :3]), Rotation.from_matrix(T[4, :3, :3])
+    assert (R_mid * r2.inv()).magnitude() == pytest.approx((r4 * R_mid.inv()).magnitude(), abs=1e-9)
+    c = lambda M: -M[:3, :3].T @ M[:3, 3]  # noqa: E731
+    assert np.allclose(c(out[3]), 0.5 * (c(T[2]) + c(T[4])))
+    with pytest.raises(ValueError, match="no registered frame"):
+        interpolate_poses(T, np.zeros(6, bool))
+
+
+def test_normalize_gauge_keeps_projections():
+    rng = np.random.default_rng(1)
+    T = _poses(5, rng)
+    xyz = rng.normal(size=(100, 3)) + [0, 0, 8]
+    pts = SparsePoints(xyz, np.zeros((100, 3), np.uint8), np.zeros(100))
+    T2, pts2, scale = normalize_gauge(T, pts)
+    assert np.allclose(T2[0], np.eye(4))
+    for i in range(5):
+        a = xyz @ T[i, :3, :3].T + T[i, :3, 3]
+        b = pts2.xyz @ T2[i, :3, :3].T + T2[i, :3, 3]
+        assert np.allclose(a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:])
+    z = np.concatenate([pts2.xyz @ T2[i, :3, :3].T[:, 2] + T2[i, 2, 3] for i in range(5)])
+    assert np.median(z) == pytest.approx(1.0, rel=0.05)
+
+
+def _video(n=4, h=32, w=48):
+    return Video(np.zeros((n, h, w, 3), np.uint8), [f"{i}.png" for i in range(n)])
+
+
+def test_bad_input_errors():
+    v = _video()
+    with pytest.raises(ValueError, match="masks .* must match frames"):
+        estimate_cameras(v, masks=np.zeros((4, 10, 10), bool))
+    with pytest.raises(ValueError, match="unknown \\['sift'\\]"):
+        estimate_cameras(v, CameraConfig(paths=("sift",)))
+    with pytest.raises(ValueError, match="backend 'nope' is not registered"):
+        estimate_cameras(v, CameraConfig(backend="nope"))
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        estimate_cameras(_video(1))
+
+
+class _FixedBackend:
+    def __init__(self, n_out=None):
+        self.n_out = n_out
+
+    def estimate(self, video, cfg, *, masks, workdir, progress):
+        n = self.n_out or len(video)
+        K = np.tile(np.array([[40.0, 0, 24], [0, 40, 16], [0, 0, 1]]), (n, 1, 1))
+        return Cameras(K, np.tile(np.eye(4), (n, 1, 1)), video.width, video.height, [], {"path": "given"}), SparsePoints.empty()
+
+
+def test_pluggable_backend():
+    register_backend("test-fixed", _FixedBackend)
+    cams, pts = estimate_cameras(_video(), CameraConfig(backend="test-fixed"))
+    assert cams.names == ["0.png", "1.png", "2.png", "3.png"] and len(pts) == 0
+    assert cams.info["backend"] == "test-fixed" and cams.info["masks_used"] is False and cams.info["cpu_s"] >= 0
+    register_backend("test-short", lambda: _FixedBackend(n_out=2))
+    with pytest.raises(RuntimeError, match="returned 2 cameras"):
+        estimate_cameras(_video(), CameraConfig(backend="test-short"))
+
+
+def _gt(Rs, K, w, h):
+    n = len(Rs)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rs
+    return Cameras(np.tile(K, (n, 1, 1)), T, w, h)
+
+
+def test_pure_pan_gets_every_pose_right():
+    frames, Rs, K, _ = pan_clip(n=10)
+    v = Video(frames, [f"{i:05d}.png" for i in range(len(frames))])
+    cams, pts = estimate_cameras(v, CameraConfig(num_threads=1, min_points=100))
+    info = cams.info
+    assert info["path"] in ("incremental", "fixed_focal", "global", "rotation_only")
+    assert len(cams) == 10 and np.isfinite(cams.T_cam_world).all()
+    assert info["attempts"] and "reason" in info
+    err = camera_errors(cams, _gt(Rs, K, v.width, v.height))
+    assert err["rot_err_deg_median"] <= 1.0
+    assert err["focal_err_rel"] <= 0.05
+    assert np.allclose(cams.T_cam_world[0], np.eye(4), atol=1e-9)  # world = first camera
+
+
+def test_still_camera_takes_the_rotation_only_path():
+    frames, _, _, _ = pan_clip(n=4, deg_per_frame=(0.0, 0.0, 0.0))
+    v = Video(frames, [f"{i}.png" for i in range(4)])
+    cams, pts = estimate_cameras(v, CameraConfig(num_threads=1))
+    assert cams.info["path"] == "rotation_only" and "does not move" in cams.info["reason"]
+    assert np.allclose(cams.T_cam_world[:, :3, :3], np.eye(3), atol=1e-3)
+    assert cams.K[0, 0, 0] == pytest.approx(1.2 * v.width)  # focal not observable: the prior
+    assert len(pts) > 0 and np.allclose(np.linalg.norm(pts.xyz, axis=1), 1.0)  # far shell
+
+
+def test_followed_subject_does_not_fool_the_cameras():
+    # a textured subject fills the centre and stays put in the image while the camera pans
+    frames, Rs, K, masks = pan_clip(n=10, subject_frac=0.6)
+    v = Video(frames, [f"{i}.png" for i in range(10)])
+    cams, _ = estimate_cameras(v, CameraConfig(num_threads=1, min_points=100))
+    err = camera_errors(cams, _gt(Rs, K, v.width, v.height))
+    assert err["rot_err_deg_median"] <= 1.0, cams.info["attempts"]
+    assert "camera does not move" not in cams.info["reason"]
