@@ -71,6 +71,8 @@ class CameraConfig:
     focal_min_inliers: int = 30
     max_features: int = 4096  # SIFT features per image
     sift_peak_threshold: float = 0.0067  # SIFT contrast threshold (COLMAP's default is 0.0067)
+    min_features: int = 500  # median SIFT features per image below which ...
+    sift_low_peak_threshold: float = 0.0015  # ... features are extracted again with this threshold
     overlap: int = 10  # sequential matching: each frame is matched with this many next frames
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
@@ -410,6 +412,7 @@ class ColmapBackend:
         with _quiet_colmap(cfg.verbose):
             if colmap_paths:
                 self._features(video, cfg, masks, workdir)
+                info["features"] = self.feature_stats
                 guess = self._focal_guess(workdir / "database.db", video, cfg)
                 info["focal_guess"] = guess
                 # start every mapping from this focal length (COLMAP's own start is the prior)
@@ -524,19 +527,42 @@ class ColmapBackend:
         reader.camera_model = cfg.camera_model
         if masks is not None:
             reader.mask_path = str(mask_dir)
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.use_gpu = False
-        ext.num_threads = cfg.num_threads
-        ext.sift.max_num_features = cfg.max_features
-        ext.sift.peak_threshold = cfg.sift_peak_threshold
-        pycolmap.extract_features(
-            str(db),
-            str(img_dir),
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=ext,
-            device=pycolmap.Device.cpu,
-        )
+        # Low-contrast footage gives few SIFT features at the default threshold: extract again
+        # with a lower one when the median image has fewer than min_features.
+        for threshold in (cfg.sift_peak_threshold, cfg.sift_low_peak_threshold):
+            if db.exists():
+                db.unlink()
+            ext = pycolmap.FeatureExtractionOptions()
+            ext.use_gpu = False
+            ext.num_threads = cfg.num_threads
+            ext.sift.max_num_features = cfg.max_features
+            ext.sift.peak_threshold = threshold
+            pycolmap.extract_features(
+                str(db),
+                str(img_dir),
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=ext,
+                device=pycolmap.Device.cpu,
+            )
+            database = pycolmap.Database.open(str(db))
+            try:
+                counts = [
+                    database.num_keypoints_for_image(im.image_id)
+                    for im in database.read_all_images()
+                ]
+            finally:
+                database.close()
+            stats = {
+                "peak_threshold": threshold,
+                "median_features": float(np.median(counts)) if counts else 0.0,
+            }
+            if (
+                stats["median_features"] >= cfg.min_features
+                or threshold <= cfg.sift_low_peak_threshold
+            ):
+                break
+        self.feature_stats = stats
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.overlap
         matching = pycolmap.FeatureMatchingOptions()
@@ -547,36 +573,49 @@ class ColmapBackend:
         )
 
     def _focal_guess(self, db_path: Path, video: Video, cfg: CameraConfig) -> dict[str, Any]:
-        """Focal length from the fundamental matrices of the verified general (non-planar,
-        non-panoramic) pairs; the prior 1.2 max(W, H) when there are too few of them."""
+        """Focal length from COLMAP's verified two-view geometries: the fundamental matrices of
+        the general pairs when they dominate (a translating camera), else the homographies of
+        the panoramic pairs (a rotating camera), else the prior 1.2 max(W, H)."""
         import pycolmap
 
-        from recon.focal import focal_from_fundamentals
+        from recon.focal import focal_from_fundamentals, focal_from_homographies
 
         db = pycolmap.Database.open(str(db_path))
         try:
             _, geometries = db.read_two_view_geometries()
         finally:
             db.close()
-        general = {
-            int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED),
-            int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED),
+        C = pycolmap.TwoViewGeometryConfiguration
+        general = {int(C.CALIBRATED), int(C.UNCALIBRATED)}
+        panoramic = {int(C.PANORAMIC), int(C.PLANAR_OR_PANORAMIC)}
+        strong = [g for g in geometries if len(g.inlier_matches) >= cfg.focal_min_inliers]
+        Fs = [g.F for g in strong if g.F is not None and int(g.config) in general]
+        Hs = [g.H for g in strong if g.H is not None and int(g.config) in panoramic]
+        w, h = video.width, video.height
+        out: dict[str, Any] = {
+            "general_pairs": len(Fs),
+            "panoramic_pairs": len(Hs),
+            "pairs": len(geometries),
         }
-        Fs = [
-            g.F
-            for g in geometries
-            if g.F is not None
-            and int(g.config) in general
-            and len(g.inlier_matches) >= cfg.focal_min_inliers
-        ]
-        prior = 1.2 * max(video.width, video.height)
-        out: dict[str, Any] = {"general_pairs": len(Fs), "pairs": len(geometries)}
-        if len(Fs) >= cfg.focal_min_pairs:
-            f = focal_from_fundamentals(Fs, video.width, video.height, cfg.rotation.focal_range)
-            out.update({"focal_px": f, "source": "fundamental matrices"})
+        if len(Fs) >= cfg.focal_min_pairs and len(Fs) >= len(Hs):
+            out.update(
+                {
+                    "focal_px": focal_from_fundamentals(Fs, w, h, cfg.rotation.focal_range),
+                    "source": "fundamental matrices",
+                }
+            )
+        elif len(Hs) >= cfg.focal_min_pairs:
+            out.update(
+                {
+                    "focal_px": focal_from_homographies(Hs, w, h, cfg.rotation.focal_range),
+                    "source": "homographies",
+                }
+            )
         else:
-            out.update({"focal_px": prior, "source": "prior 1.2 max(W, H) (too few general pairs)"})
-        out["f_over_w"] = out["focal_px"] / video.width
+            out.update(
+                {"focal_px": 1.2 * max(w, h), "source": "prior 1.2 max(W, H) (too few pairs)"}
+            )
+        out["f_over_w"] = out["focal_px"] / w
         return out
 
     def _set_fixed_focal(self, db_path: Path, focal: float) -> None:
