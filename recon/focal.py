@@ -1,9 +1,9 @@
 """Focal length (pixels) from two-view relations, with the principal point at the image centre.
 
 - ``focal_from_fundamentals``: for the right focal length ``K^T F K`` is an essential matrix, whose
-  two non-zero singular values are equal (Mendonca and Cipolla, CVPR 1999). The cost
-  ``(s1 - s2) / (s1 + s2)`` is truncated per pair and summed over many pairs; its minimum over a
-  log-spaced grid (then golden-section refined) is the estimate. Needs camera translation: pure
+  two non-zero singular values are equal (Mendonca and Cipolla, CVPR 1999). Every pair votes with
+  the focal length that minimises ``(s1 - s2) / (s1 + s2)``; the median vote is the estimate and
+  the fraction of pairs agreeing with it says how much to trust it. Needs camera translation: pure
   rotations give no fundamental matrix, and nearly pure ones give noise.
 - ``focal_from_homographies``: for a rotating camera ``K^-1 H K`` is a rotation; the focal length
   that makes it closest to one (over several homographies) is the estimate.
@@ -46,17 +46,28 @@ def focal_from_fundamentals(
     width: int,
     height: int,
     frange: tuple[float, float] = (0.3, 3.0),  # search range of f / max(W, H)
-    truncate: float = 0.3,
-) -> float:
-    """Focal length in pixels that best turns every F into an essential matrix."""
+    agree: float = 0.2,  # a pair agrees when its own best focal is within 20% of the estimate
+) -> tuple[float, float]:
+    """Focal length in pixels that best turns the F matrices into essential matrices, and the
+    fraction of pairs that agree with it. Each pair votes with its own best focal length on a
+    log grid; the estimate is the median vote (a pair whose best value is the edge of the range
+    carries no information and does not vote)."""
     if not Fs:
         raise ValueError("focal_from_fundamentals: no fundamental matrix given")
     s = max(width, height)
-
-    def cost(f: float) -> float:
-        return sum(min(essential_cost(F, f, width, height), truncate) for F in Fs)
-
-    return _grid_search(cost, frange[0] * s, frange[1] * s)
+    grid = np.geomspace(frange[0] * s, frange[1] * s, 80)
+    votes = []
+    for F in Fs:
+        i = int(np.argmin([essential_cost(F, f, width, height) for f in grid]))
+        if 0 < i < len(grid) - 1:
+            votes.append(grid[i])
+    if not votes:
+        return float("nan"), 0.0
+    f = float(np.median(votes))
+    agreement = float(
+        np.mean(np.abs(np.log(np.array(votes) / f)) < np.log1p(agree)) * len(votes) / len(Fs)
+    )
+    return f, agreement
 
 
 def _orthogonality_cost(Hs: list[np.ndarray], f: float, w: int, h: int) -> float:

@@ -69,6 +69,7 @@ class CameraConfig:
     release_focal_gain: float = 0.1  # fixed_focal: free the focal when that cuts the error 10%
     focal_min_pairs: int = 10  # general image pairs needed to estimate the focal from F matrices
     focal_min_inliers: int = 30
+    focal_min_agreement: float = 0.5  # fraction of F pairs that must agree with the estimate
     max_features: int = 4096  # SIFT features per image
     sift_peak_threshold: float = 0.0067  # SIFT contrast threshold (COLMAP's default is 0.0067)
     min_features: int = 500  # median SIFT features per image below which ...
@@ -413,22 +414,40 @@ class ColmapBackend:
             if colmap_paths:
                 self._features(video, cfg, masks, workdir)
                 info["features"] = self.feature_stats
-                guess = self._focal_guess(workdir / "database.db", video, cfg)
-                info["focal_guess"] = guess
-                # start every mapping from this focal length (COLMAP's own start is the prior)
-                self._set_fixed_focal(workdir / "database.db", cfg.fixed_focal or guess["focal_px"])
+                # start the mappings from this focal length (COLMAP's own start is the prior)
+                info["focal_guess"] = self._focal_guess(workdir / "database.db", video, cfg)
+            start_focal = cfg.fixed_focal or (
+                info["focal_guess"]["focal_px"] if colmap_paths else 0.0
+            )
+            prior = 1.2 * max(video.width, video.height)
             for path in colmap_paths:
-                seeds = range(cfg.incremental_seeds) if path == "incremental" else range(1)
-                for k in seeds:
+                # (seed, focal length in the database) of each run of this path
+                if path == "incremental":
+                    runs = [(cfg.seed + k, start_focal) for k in range(cfg.incremental_seeds)]
+                elif (
+                    path == "fixed_focal"
+                    and not cfg.fixed_focal
+                    and info["focal_guess"]["source"] == "fundamental matrices"
+                    and abs(start_focal / prior - 1) > 0.1
+                ):
+                    # an F-based estimate can be wrong: the prior gets a chance too. (Not after a
+                    # homography estimate: on a pure pan a wrong focal length makes COLMAP invent
+                    # parallax and succeed with wrong rotations.)
+                    runs = [(cfg.seed, start_focal), (cfg.seed, prior)]
+                else:
+                    runs = [(cfg.seed, start_focal)]
+                for seed, focal in runs:
                     t0 = time.process_time()
                     bar.set_postfix_str(path)
+                    self._set_fixed_focal(workdir / "database.db", focal)
                     try:
-                        model = self._map(video, cfg, workdir, path, cfg.seed + k)
+                        model = self._map(video, cfg, workdir, path, seed)
                     except RuntimeError as e:
                         attempts.append(
                             {
                                 "path": path,
-                                "seed": cfg.seed + k,
+                                "seed": seed,
+                                "start_focal_px": focal,
                                 "passed": False,
                                 "reasons": [str(e)],
                             }
@@ -437,7 +456,8 @@ class ColmapBackend:
                     figures, reasons = check_model(model, video, cfg, masks)
                     attempt = {
                         "path": path,
-                        "seed": cfg.seed + k,
+                        "seed": seed,
+                        "start_focal_px": focal,
                         **figures,
                         "passed": not reasons,
                         "reasons": reasons,
@@ -597,14 +617,15 @@ class ColmapBackend:
             "panoramic_pairs": len(Hs),
             "pairs": len(geometries),
         }
-        if len(Fs) >= cfg.focal_min_pairs and len(Fs) >= len(Hs):
-            out.update(
-                {
-                    "focal_px": focal_from_fundamentals(Fs, w, h, cfg.rotation.focal_range),
-                    "source": "fundamental matrices",
-                }
-            )
-        elif len(Hs) >= cfg.focal_min_pairs:
+        f_F, agreement = (
+            focal_from_fundamentals(Fs, w, h, cfg.rotation.focal_range)
+            if len(Fs) >= cfg.focal_min_pairs
+            else (float("nan"), 0.0)
+        )
+        out["fundamental_agreement"] = agreement
+        if len(Fs) >= len(Hs) and agreement >= cfg.focal_min_agreement:
+            out.update({"focal_px": f_F, "source": "fundamental matrices"})
+        elif len(Hs) >= cfg.focal_min_pairs and len(Hs) > len(Fs):
             out.update(
                 {
                     "focal_px": focal_from_homographies(Hs, w, h, cfg.rotation.focal_range),
@@ -640,6 +661,9 @@ class ColmapBackend:
 
         db, img_dir = wd / "database.db", wd / "images"
         out = wd / f"sparse_{path}_{seed}"
+        k = 1
+        while out.exists():  # a path run again (another start focal length) keeps its own model
+            out, k = wd / f"sparse_{path}_{seed}_{k}", k + 1
         out.mkdir(parents=True, exist_ok=True)
         fixed = path == "fixed_focal"
         if path in ("incremental", "fixed_focal"):
