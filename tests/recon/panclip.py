@@ -19,16 +19,35 @@ def pan_clip(
 ):
     """Returns frames [N, H, W, 3] uint8, R_cam_world [N, 3, 3], K [3, 3], masks [N, H, W] bool."""
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
-    src = np.concatenate([skimage.data.astronaut(), cv2.resize(skimage.data.coffee(), (512, 512))], 1)
+    src = np.concatenate(
+        [skimage.data.astronaut(), cv2.resize(skimage.data.coffee(), (512, 512))], 1
+    )
     src = cv2.resize(src, (1600, 800), interpolation=cv2.INTER_AREA)
     Ks = np.array([[800.0, 0, 800], [0, 800, 400], [0, 0, 1]])
-    Rs = np.stack([Rotation.from_euler("yxz", np.multiply(deg_per_frame, i), degrees=True).as_matrix() for i in range(n)])
+    Rs = np.stack(
+        [
+            Rotation.from_euler("yxz", np.multiply(deg_per_frame, i), degrees=True).as_matrix()
+            for i in range(n)
+        ]
+    )
+    # OpenCV warps in integer pixel coordinates; ours put pixel centres at +0.5
+    shift = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
     frames = np.stack(
-        [cv2.warpPerspective(src, Ks @ R.T @ np.linalg.inv(K), (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP) for R in Rs]
+        [
+            cv2.warpPerspective(
+                src,
+                np.linalg.inv(shift) @ Ks @ R.T @ np.linalg.inv(K) @ shift,
+                (width, height),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            )
+            for R in Rs
+        ]
     )
     masks = np.zeros((n, height, width), bool)
     if subject_frac > 0:
-        tex = cv2.resize(skimage.data.chelsea(), (int(subject_frac * width), int(subject_frac * height)))
+        tex = cv2.resize(
+            skimage.data.chelsea(), (int(subject_frac * width), int(subject_frac * height))
+        )
         y0, x0 = (height - tex.shape[0]) // 2, (width - tex.shape[1]) // 2
         frames[:, y0 : y0 + tex.shape[0], x0 : x0 + tex.shape[1]] = tex
         masks[:, y0 : y0 + tex.shape[0], x0 : x0 + tex.shape[1]] = True

@@ -75,7 +75,9 @@ def test_flow_matches_follow_a_known_shift():
     assert len(xa) > 200
     # R_cam_world = 1 degree about y: a point at the centre moves f * tan(1 deg) = 3.8 px right
     centre = np.linalg.norm(xa - [120, 68], axis=1) < 20
-    assert np.median(xb[centre, 0] - xa[centre, 0]) == pytest.approx(220 * np.tan(np.radians(1.0)), abs=0.3)
+    assert np.median(xb[centre, 0] - xa[centre, 0]) == pytest.approx(
+        220 * np.tan(np.radians(1.0)), abs=0.3
+    )
 
 
 def test_static_consistency_rejects_poses_that_follow_a_dominant_subject():
@@ -84,7 +86,9 @@ def test_static_consistency_rejects_poses_that_follow_a_dominant_subject():
     Ks = np.tile(Kc, (n, 1, 1))
     T_true = np.tile(np.eye(4), (n, 1, 1))
     T_true[:, :3, :3] = Rs
-    T_subject = np.tile(np.eye(4), (n, 1, 1))  # what a model of the followed subject looks like: no motion
+    T_subject = np.tile(
+        np.eye(4), (n, 1, 1)
+    )  # what a model of the followed subject looks like: no motion
     good = static_consistency(frames, Ks, T_true, min_depth=1.0)
     bad = static_consistency(frames, Ks, T_subject, min_depth=1.0)
     assert good["region"] == "border" and good["frac"] > 0.9

@@ -76,14 +76,20 @@ class _FixedBackend:
     def estimate(self, video, cfg, *, masks, workdir, progress):
         n = self.n_out or len(video)
         K = np.tile(np.array([[40.0, 0, 24], [0, 40, 16], [0, 0, 1]]), (n, 1, 1))
-        return Cameras(K, np.tile(np.eye(4), (n, 1, 1)), video.width, video.height, [], {"path": "given"}), SparsePoints.empty()
+        return Cameras(
+            K, np.tile(np.eye(4), (n, 1, 1)), video.width, video.height, [], {"path": "given"}
+        ), SparsePoints.empty()
 
 
 def test_pluggable_backend():
     register_backend("test-fixed", _FixedBackend)
     cams, pts = estimate_cameras(_video(), CameraConfig(backend="test-fixed"))
     assert cams.names == ["0.png", "1.png", "2.png", "3.png"] and len(pts) == 0
-    assert cams.info["backend"] == "test-fixed" and cams.info["masks_used"] is False and cams.info["cpu_s"] >= 0
+    assert (
+        cams.info["backend"] == "test-fixed"
+        and cams.info["masks_used"] is False
+        and cams.info["cpu_s"] >= 0
+    )
     register_backend("test-short", lambda: _FixedBackend(n_out=2))
     with pytest.raises(RuntimeError, match="returned 2 cameras"):
         estimate_cameras(_video(), CameraConfig(backend="test-short"))
@@ -128,3 +134,56 @@ def test_followed_subject_does_not_fool_the_cameras():
     err = camera_errors(cams, _gt(Rs, K, v.width, v.height))
     assert err["rot_err_deg_median"] <= 1.0, cams.info["attempts"]
     assert "camera does not move" not in cams.info["reason"]
+
+
+def test_masks_reach_feature_extraction(tmp_path):
+    import cv2
+
+    frames, _, _, masks = pan_clip(n=4, subject_frac=0.5)
+    v = Video(frames, [f"{i}.png" for i in range(4)])
+    cams, _ = estimate_cameras(
+        v, CameraConfig(num_threads=1, min_points=50), masks=masks, workdir=tmp_path
+    )
+    assert cams.info["masks_used"] is True
+    m = cv2.imread(str(tmp_path / "masks" / "00000.png.png"), cv2.IMREAD_GRAYSCALE)
+    assert m.shape == masks[0].shape
+    assert (m[masks[0]] == 0).all() and (m[~masks[0]] > 0).mean() > 0.9  # black = no features
+
+
+def test_camera_translation_synthetic_clip():
+    """A translating (orbiting) camera around a textured scene with one moving object."""
+    from recon.synthetic import make_clip
+
+    clip = make_clip(
+        1,
+        camera_motion="orbit",
+        num_frames=12,
+        photo_prob=1.0,
+        focal_range=(0.6, 1.0),
+        object_size_range=(0.1, 0.3),
+        num_objects=1,
+        jitter_prob=0.0,
+    )
+    cams, pts = estimate_cameras(clip.video, CameraConfig(num_threads=1, min_points=300))
+    assert cams.info["path"] != "rotation_only", cams.info["attempts"]
+    assert len(cams) == 12 and len(pts) >= 300
+    err = camera_errors(cams, clip.cameras)
+    assert err["rot_err_deg_median"] <= 1.0, err
+    assert err["focal_err_rel"] <= 0.05, err
+    assert err["tdir_err_deg_median"] <= 5.0, err
+
+
+def test_colmap_then_opencv_png_import_order():
+    """pycolmap loaded before OpenCV breaks cv2's PNG writer; our modules load OpenCV first."""
+    import subprocess
+    import sys
+
+    code = (
+        "import recon.colmap_io, recon.sfm, pycolmap, cv2, numpy as np\n"
+        "ok, buf = cv2.imencode('.png', np.zeros((8, 8, 3), np.uint8)); assert ok\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="."
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-500:]
