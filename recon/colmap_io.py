@@ -205,7 +205,13 @@ def read_colmap(folder: str | Path) -> tuple[Cameras, SparsePoints]:
         np.stack(Ks), np.stack(Ts), int(width), int(height), [im.name for im in images], info
     )
 
-    frame_of = {im.image_id: i for i, im in enumerate(images)}
+    points = points_from_reconstruction(rec, {im.image_id: i for i, im in enumerate(images)})
+    return cameras, points
+
+
+def points_from_reconstruction(rec, frame_of: dict[int, int]) -> SparsePoints:
+    """The 3D points of a ``pycolmap.Reconstruction`` with their observations in the frames
+    ``frame_of`` maps image ids to (observations in other images are left out)."""
     ids = sorted(rec.points3D.keys())
     xyz = np.zeros((len(ids), 3))
     rgb = np.zeros((len(ids), 3), np.uint8)
@@ -213,17 +219,14 @@ def read_colmap(folder: str | Path) -> tuple[Cameras, SparsePoints]:
     of, op, oxy = [], [], []
     for p, pid in enumerate(ids):
         pt = rec.points3D[pid]
-        xyz[p] = pt.xyz
-        rgb[p] = pt.color
-        err[p] = pt.error if pt.error >= 0 else 0.0
+        xyz[p], rgb[p], err[p] = pt.xyz, pt.color, max(pt.error, 0.0)
         for el in pt.track.elements:
             f = frame_of.get(el.image_id)
-            if f is None:
-                continue
-            of.append(f)
-            op.append(p)
-            oxy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
-    points = SparsePoints(
+            if f is not None:
+                of.append(f)
+                op.append(p)
+                oxy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+    return SparsePoints(
         xyz,
         rgb,
         err,
@@ -231,4 +234,3 @@ def read_colmap(folder: str | Path) -> tuple[Cameras, SparsePoints]:
         np.array(op, np.int64),
         np.array(oxy, np.float32).reshape(-1, 2),
     )
-    return cameras, points

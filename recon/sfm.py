@@ -47,6 +47,7 @@ import cv2  # load OpenCV before pycolmap: the other order breaks cv2's PNG writ
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from recon.colmap_io import points_from_reconstruction
 from recon.pose_checks import (
     StaticCheckConfig,
     border_band,
@@ -772,23 +773,8 @@ def reconstruction_to_model(rec, n: int) -> Model:
         registered[i] = True
         K[i] = np.asarray(rec.cameras[img.camera_id].calibration_matrix(), dtype=np.float64)
         T[i, :3, :] = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
-    ids = sorted(rec.points3D.keys())
-    xyz = np.zeros((len(ids), 3))
-    rgb = np.zeros((len(ids), 3), np.uint8)
-    err = np.zeros(len(ids))
-    of, op, oxy = [], [], []
-    for p, pid in enumerate(ids):
-        pt = rec.points3D[pid]
-        xyz[p], rgb[p], err[p] = pt.xyz, pt.color, max(pt.error, 0.0)
-        for el in pt.track.elements:
-            if el.image_id in frame_of:
-                of.append(frame_of[el.image_id])
-                op.append(p)
-                oxy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
-    pts = SparsePoints(
-        xyz, rgb, err, np.array(of, np.int64), np.array(op, np.int64), np.array(oxy).reshape(-1, 2)
-    )
-    reproj = float(rec.compute_mean_reprojection_error()) if len(ids) else float("nan")
+    pts = points_from_reconstruction(rec, frame_of)
+    reproj = float(rec.compute_mean_reprojection_error()) if len(pts) else float("nan")
     return Model(K, T, registered, pts, 0.0, reproj)
 
 
