@@ -2,8 +2,8 @@
 
 For every DAVIS sequence: which camera path was taken, how many frames registered, points,
 reprojection error, f/W and CPU seconds (no masks unless ``--masks gt``). On synthetic clips with
-ground truth: rotation and focal-length error of the cameras, track end-point error and (when the
-depth stage is available) depth abs-rel. Plus the CPU time of the whole geometry stage (tracks +
+ground truth: rotation and focal-length error of the cameras (with and without GT masks), track
+end-point error, and depth abs-rel (from the ground-truth cameras and from the estimated ones). Plus the CPU time of the whole geometry stage (tracks +
 cameras + depth) on one 50-frame 427x240 clip. Writes ``DIR/results.json`` and ``DIR/report.md``;
 results are rewritten after every sequence, so an interrupted run keeps what it finished.
 """
@@ -122,22 +122,15 @@ def run_sequence(root: str, name: str, args: argparse.Namespace) -> dict[str, An
     }
 
 
-def _depth_stage():
-    try:
-        from recon.depth import estimate_depth
-    except ImportError:
-        return None
-    return estimate_depth
-
-
 def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
     """Camera, track and depth errors on synthetic clips with ground truth."""
-    from recon.evaluate import camera_errors, depth_abs_rel, track_epe
+    from recon.depth import estimate_depth
+    from recon.evaluate import camera_errors
     from recon.sfm import CameraConfig, estimate_cameras
     from recon.synthetic import make_clip
-    from recon.tracks import TrackConfig, compute_tracks
+    from recon.synthetic.evaluate import synthetic_depth_errors, synthetic_track_errors
+    from recon.tracks import compute_tracks
 
-    estimate_depth = _depth_stage()
     rows = []
     for motion in SYNTHETIC_MOTIONS:
         for seed in range(args.synthetic):
@@ -147,6 +140,7 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
                 "motion": motion,
                 "dynamic_frac": float(clip.video.gt_masks.mean()),
             }
+            cams = None
             for label, masks in (("none", None), ("gt", clip.video.gt_masks)):
                 t0 = time.process_time()
                 cams, _ = estimate_cameras(
@@ -158,13 +152,19 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
                     **err,
                     "cpu_s": time.process_time() - t0,
                 }
-            # tracks on the ground-truth query grid, EPE of the static ones
-            tracks = compute_tracks(clip.video.frames, TrackConfig(grid=(40, 24)))
-            row["track_epe_px"] = _track_epe_vs_gt(tracks, clip, track_epe)
-            if estimate_depth is not None:
-                depth = estimate_depth(clip.video.frames, clip.cameras)
-                pred = getattr(depth, "depth", depth)
-                row["depth_abs_rel"] = depth_abs_rel(pred, clip.depth, ~clip.video.gt_masks)
+            flows: dict = {}
+            tracks = compute_tracks(clip.video.frames, flows=flows)
+            row["tracks"] = synthetic_track_errors(clip, tracks)
+            row["track_epe_px"] = row["tracks"]["epe_median"]
+            # depth from the ground-truth cameras (the depth stage's own accuracy) ...
+            depth = estimate_depth(clip.video.frames, clip.cameras, flows=flows)
+            row["depth"] = synthetic_depth_errors(clip, depth)
+            row["depth_abs_rel"] = row["depth"]["abs_rel"]
+            # ... and from the estimated cameras (the geometry stage end to end, GT masks)
+            depth_est = estimate_depth(
+                clip.video.frames, cams, flows=flows, masks=clip.video.gt_masks
+            )
+            row["depth_abs_rel_est_cameras"] = synthetic_depth_errors(clip, depth_est)["abs_rel"]
             rows.append(row)
     summary: dict[str, Any] = {}
     for label in ("none", "gt"):
@@ -175,35 +175,17 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
             "focal_err_rel_median": float(np.median(foc)) if foc else None,
             "clips_rot_le_1deg": int(sum(r <= 1.0 for r in rot)),
             "clips_focal_le_5pct": int(sum(f <= 0.05 for f in foc)),
+            "clips": len(rows),
         }
-    epe = [r["track_epe_px"] for r in rows if r.get("track_epe_px") is not None]
-    summary["track_epe_px_median"] = float(np.median(epe)) if epe else None
-    dep = [r["depth_abs_rel"] for r in rows if "depth_abs_rel" in r]
-    summary["depth_abs_rel_median"] = float(np.median(dep)) if dep else "depth stage not available"
+    for key in ("track_epe_px", "depth_abs_rel", "depth_abs_rel_est_cameras"):
+        vals = [r[key] for r in rows if r.get(key) is not None and np.isfinite(r[key])]
+        summary[f"{key}_median"] = float(np.median(vals)) if vals else None
     return {"clips": rows, "summary": summary}
-
-
-def _track_epe_vs_gt(tracks, clip, track_epe) -> float | None:
-    """EPE of predicted tracks started at the ground-truth query grid (static tracks only)."""
-    from recon.types import Tracks
-
-    gt = clip.tracks
-    q = gt.xy[0]
-    # match every ground-truth query to the predicted track that starts closest to it in frame 0
-    start = tracks.xy[0]
-    ok = tracks.visible[0]
-    if not ok.any():
-        return None
-    idx = np.flatnonzero(ok)
-    d = np.linalg.norm(start[idx][None] - q[:, None], axis=2)
-    best = idx[np.argmin(d, axis=1)]
-    close = d.min(axis=1) < 0.5
-    pred = Tracks(tracks.xy[:, best], tracks.visible[:, best] & close[None])
-    return track_epe(pred, gt, ~clip.track_dynamic)
 
 
 def run_timing(args: argparse.Namespace) -> dict[str, Any]:
     """CPU seconds of tracks + cameras + depth for one synthetic clip of ``timing_frames`` at 427x240."""
+    from recon.depth import estimate_depth
     from recon.sfm import CameraConfig, estimate_cameras
     from recon.synthetic import make_clip
     from recon.tracks import compute_tracks
@@ -211,23 +193,23 @@ def run_timing(args: argparse.Namespace) -> dict[str, Any]:
     clip = make_clip(
         0, camera_motion="sideways", num_frames=args.timing_frames, width=427, height=240
     )
-    out: dict[str, Any] = {"frames": args.timing_frames, "size": "427x240"}
+    out: dict[str, Any] = {
+        "frames": args.timing_frames,
+        "size": "427x240",
+        "clip": "synthetic seed 0, sideways",
+    }
+    flows: dict = {}
     t0 = time.process_time()
-    compute_tracks(clip.video.frames)
+    compute_tracks(clip.video.frames, flows=flows)
     out["tracks_cpu_s"] = time.process_time() - t0
     t0 = time.process_time()
     cams, _ = estimate_cameras(clip.video, CameraConfig(num_threads=args.threads))
     out["cameras_cpu_s"] = time.process_time() - t0
     out["cameras_path"] = cams.info["path"]
-    estimate_depth = _depth_stage()
-    if estimate_depth is not None:
-        t0 = time.process_time()
-        estimate_depth(clip.video.frames, cams)
-        out["depth_cpu_s"] = time.process_time() - t0
-    else:
-        out["depth_cpu_s"] = None
-        out["note"] = "depth stage not available in this version: total excludes it"
-    out["total_cpu_s"] = sum(v for k, v in out.items() if k.endswith("_cpu_s") and v is not None)
+    t0 = time.process_time()
+    estimate_depth(clip.video.frames, cams, flows=flows)
+    out["depth_cpu_s"] = time.process_time() - t0
+    out["total_cpu_s"] = out["tracks_cpu_s"] + out["cameras_cpu_s"] + out["depth_cpu_s"]
     return out
 
 
@@ -261,15 +243,16 @@ def write_report(results: dict[str, Any], out: Path) -> None:
     if syn:
         lines += ["", "## Synthetic clips (ground truth)", ""]
         lines += [
-            "| motion | seed | dyn frac | path (no masks) | rot ° | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| motion | seed | dyn frac | path (no masks) | rot ° | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel (GT cams) | depth abs-rel (est. cams) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in syn["clips"]:
             a, b = r["masks_none"], r["masks_gt"]
             lines.append(
                 f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | "
                 f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | {b['focal_err_rel']:.3f} | "
-                f"{_fmt(r.get('track_epe_px'))} | {_fmt(r.get('depth_abs_rel'))} |"
+                f"{_fmt(r.get('track_epe_px'))} | {_fmt(r.get('depth_abs_rel'))} | "
+                f"{_fmt(r.get('depth_abs_rel_est_cameras'))} |"
             )
         lines += ["", f"Summary: `{syn['summary']}`"]
     t = results.get("timing")

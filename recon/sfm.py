@@ -514,9 +514,9 @@ class ColmapBackend:
         info["reliable"] = not warnings
         info["rotation_model"] = rinfo
         info["checks"] = figures
-        info["depth_hint"] = (
-            f"far shell of radius {cfg.rotation.shell_radius}: depth is not observable"
-        )
+        info["far_depth"] = (
+            cfg.rotation.shell_radius
+        )  # recon.depth uses it: depth is not observable
         return finish(model, video, "rotation_only", {**info, **figures})
 
     # --- COLMAP steps

@@ -124,6 +124,7 @@ def test_still_camera_takes_the_rotation_only_path():
     assert np.allclose(cams.T_cam_world[:, :3, :3], np.eye(3), atol=1e-3)
     assert cams.K[0, 0, 0] == pytest.approx(1.2 * v.width)  # focal not observable: the prior
     assert len(pts) > 0 and np.allclose(np.linalg.norm(pts.xyz, axis=1), 1.0)  # far shell
+    assert cams.info["far_depth"] == 1.0  # tells the depth stage where the shell is
 
 
 def test_followed_subject_does_not_fool_the_cameras():
