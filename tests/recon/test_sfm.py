@@ -188,3 +188,19 @@ def test_colmap_then_opencv_png_import_order():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="."
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-500:]
+
+
+def test_result_saves_as_cameras_json_and_colmap_text(tmp_path):
+    from recon.colmap_io import read_colmap, write_colmap_text
+
+    frames, _, _, _ = pan_clip(n=5)
+    v = Video(frames, [f"{i:05d}.png" for i in range(5)])
+    cams, pts = estimate_cameras(v, CameraConfig(num_threads=1, min_points=50))
+    cams.save(tmp_path / "cameras.json")
+    back = Cameras.load(tmp_path / "cameras.json")
+    assert (
+        np.allclose(back.T_cam_world, cams.T_cam_world) and back.info["path"] == cams.info["path"]
+    )
+    write_colmap_text(tmp_path / "colmap/sparse/0", cams, pts)
+    cams2, pts2 = read_colmap(tmp_path / "colmap/sparse/0")
+    assert np.allclose(cams2.T_cam_world, cams.T_cam_world, atol=1e-9) and len(pts2) == len(pts)
