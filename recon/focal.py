@@ -77,10 +77,10 @@ def _orthogonality_cost(Hs: list[np.ndarray], f: float, w: int, h: int) -> float
     for H in Hs:
         M = Ki @ H @ K
         d = np.linalg.det(M)
-        if d <= 0:
+        if abs(d) < 1e-300:
             cost += 1.0
             continue
-        M = M / np.cbrt(d)
+        M = M / np.cbrt(d)  # homographies are known up to a scale of either sign
         cost += float(np.sum((M.T @ M - np.eye(3)) ** 2))
     return cost
 

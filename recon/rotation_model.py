@@ -111,7 +111,7 @@ def fit_rotation_model(
             sel = rng.choice(len(xa), cfg.max_matches, replace=False)
             xa, xb = xa[sel], xb[sel]
         pairs.append((a, b, xa, xb))
-        Hs[(a, b)] = H / np.cbrt(np.linalg.det(H)) if np.linalg.det(H) > 0 else H
+        Hs[(a, b)] = H / np.cbrt(np.linalg.det(H))  # unit determinant, either sign
 
     info: dict = {"pairs": len(pairs), "pairs_tried": len(jobs)}
     # chain consecutive homographies (identity where a pair failed: the camera is assumed still)

@@ -38,3 +38,12 @@ def test_focal_from_homographies_recovers_the_focal_length():
         R = Rotation.from_rotvec(rng.normal(scale=0.15, size=3)).as_matrix()
         Hs.append(2.0 * K @ R @ np.linalg.inv(K))  # homographies are known up to scale
     assert focal_from_homographies(Hs, W, H) == pytest.approx(F_TRUE, rel=1e-3)
+
+
+def test_homographies_of_negative_scale_count_the_same():
+    rng = np.random.default_rng(2)
+    Hs = [
+        -K @ Rotation.from_rotvec(rng.normal(scale=0.15, size=3)).as_matrix() @ np.linalg.inv(K)
+        for _ in range(4)
+    ]
+    assert focal_from_homographies(Hs, W, H) == pytest.approx(F_TRUE, rel=1e-3)
