@@ -8,8 +8,11 @@ order until one passes the acceptance checks:
 
 1. ``incremental``  incremental mapping, one shared camera with free focal length (a few seeds:
    the mapper is randomised and sometimes fails on a clip it usually solves);
-2. ``fixed_focal``  the same with the focal length fixed (``fixed_focal`` px, else 1.2 max(W, H)):
-   rescues pure pans, on which self-calibration runs away;
+2. ``fixed_focal``  the same with the focal length fixed (``fixed_focal`` px, else the focal
+   length that makes the fundamental matrices of the verified image pairs closest to essential
+   matrices, else 1.2 max(W, H)), released in a final adjustment only when the data clearly
+   prefer another value: rescues pure pans, on which self-calibration runs away, without
+   forcing a wrong focal length on wide-angle clips;
 3. ``global``       global mapping (GLOMAP, bundled as ``pycolmap.global_mapping``);
 4. ``rotation_only`` a rotation-only model (``recon.rotation_model``) for static cameras and pure
    pans: rotations from homographies, a focal length from them when the pan is wide enough, and
@@ -44,6 +47,7 @@ import cv2  # load OpenCV before pycolmap: the other order breaks cv2's PNG writ
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from recon.colmap_io import points_from_reconstruction
 from recon.pose_checks import (
     StaticCheckConfig,
     border_band,
@@ -62,11 +66,15 @@ class CameraConfig:
     backend: str = "colmap"  # a name registered with register_backend
     paths: tuple[str, ...] = PATHS  # mapping paths tried in order (subset of PATHS)
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP model of the shared camera while mapping
-    fixed_focal: float = 0.0  # focal length in pixels for the fixed_focal path (0 = 1.2 max(W, H))
-    release_focal_gain: float = (
-        0.1  # fixed_focal: free the focal length when that cuts the error by 10%
-    )
+    fixed_focal: float = 0.0  # known focal length in pixels (0 = estimate it; see fixed_focal path)
+    release_focal_gain: float = 0.1  # fixed_focal: free the focal when that cuts the error 10%
+    focal_min_pairs: int = 10  # general image pairs needed to estimate the focal from F matrices
+    focal_min_inliers: int = 30
+    focal_min_agreement: float = 0.5  # fraction of F pairs that must agree with the estimate
     max_features: int = 4096  # SIFT features per image
+    sift_peak_threshold: float = 0.0067  # SIFT contrast threshold (COLMAP's default is 0.0067)
+    min_features: int = 500  # median SIFT features per image below which ...
+    sift_low_peak_threshold: float = 0.0015  # ... features are extracted again with this threshold
     overlap: int = 10  # sequential matching: each frame is matched with this many next frames
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
@@ -203,13 +211,16 @@ def interpolate_poses(T: np.ndarray, registered: np.ndarray) -> np.ndarray:  # [
     return out
 
 
-def normalize_gauge(T: np.ndarray, points: SparsePoints) -> tuple[np.ndarray, SparsePoints, float]:
-    """World = first camera; scale so that the median depth of the points (over the cameras) is 1."""
+def normalize_gauge(
+    T: np.ndarray, points: SparsePoints, rescale: bool = True
+) -> tuple[np.ndarray, SparsePoints, float]:
+    """World = first camera; scale (when ``rescale``) so that the median depth of the points
+    (over the cameras) is 1."""
     T0_inv = np.linalg.inv(T[0])
     T_new = T @ T0_inv
     xyz = points.xyz @ T[0, :3, :3].T + T[0, :3, 3]
     scale = 1.0
-    if len(xyz):
+    if rescale and len(xyz):
         z = np.concatenate(
             [xyz @ Ti[:3, :3].T[:, 2] + Ti[2, 3] for Ti in T_new[:: max(1, len(T) // 10)]]
         )
@@ -328,10 +339,11 @@ def finish(model: Model, video: Video, path: str, info: dict) -> tuple[Cameras, 
     K = model.K.copy()
     if interp:  # unregistered frames take the shared (median) intrinsics
         K[~model.registered] = np.median(model.K[model.registered], axis=0)
-    T, pts, scale = normalize_gauge(T, model.points)
-    info.update(
-        {"path": path, "interpolated": interp, "world": "first camera; median point depth = 1"}
-    )
+    # no translation on the rotation-only path: keep the far shell at its configured radius
+    rescale = path != "rotation_only"
+    T, pts, scale = normalize_gauge(T, model.points, rescale)
+    world = "first camera" + ("; median point depth = 1" if rescale else "; cameras at the origin")
+    info.update({"path": path, "interpolated": interp, "world": world})
     return Cameras(K, T, video.width, video.height, list(video.names), info), pts
 
 
@@ -402,18 +414,41 @@ class ColmapBackend:
         with _quiet_colmap(cfg.verbose):
             if colmap_paths:
                 self._features(video, cfg, masks, workdir)
+                info["features"] = self.feature_stats
+                # start the mappings from this focal length (COLMAP's own start is the prior)
+                info["focal_guess"] = self._focal_guess(workdir / "database.db", video, cfg)
+            start_focal = cfg.fixed_focal or (
+                info["focal_guess"]["focal_px"] if colmap_paths else 0.0
+            )
+            prior = 1.2 * max(video.width, video.height)
             for path in colmap_paths:
-                seeds = range(cfg.incremental_seeds) if path == "incremental" else range(1)
-                for k in seeds:
+                # (seed, focal length in the database) of each run of this path
+                if path == "incremental":
+                    runs = [(cfg.seed + k, start_focal) for k in range(cfg.incremental_seeds)]
+                elif (
+                    path == "fixed_focal"
+                    and not cfg.fixed_focal
+                    and info["focal_guess"]["source"] == "fundamental matrices"
+                    and abs(start_focal / prior - 1) > 0.1
+                ):
+                    # an F-based estimate can be wrong: the prior gets a chance too. (Not after a
+                    # homography estimate: on a pure pan a wrong focal length makes COLMAP invent
+                    # parallax and succeed with wrong rotations.)
+                    runs = [(cfg.seed, start_focal), (cfg.seed, prior)]
+                else:
+                    runs = [(cfg.seed, start_focal)]
+                for seed, focal in runs:
                     t0 = time.process_time()
                     bar.set_postfix_str(path)
+                    self._set_fixed_focal(workdir / "database.db", focal)
                     try:
-                        model = self._map(video, cfg, workdir, path, cfg.seed + k)
+                        model = self._map(video, cfg, workdir, path, seed)
                     except RuntimeError as e:
                         attempts.append(
                             {
                                 "path": path,
-                                "seed": cfg.seed + k,
+                                "seed": seed,
+                                "start_focal_px": focal,
                                 "passed": False,
                                 "reasons": [str(e)],
                             }
@@ -422,7 +457,8 @@ class ColmapBackend:
                     figures, reasons = check_model(model, video, cfg, masks)
                     attempt = {
                         "path": path,
-                        "seed": cfg.seed + k,
+                        "seed": seed,
+                        "start_focal_px": focal,
                         **figures,
                         "passed": not reasons,
                         "reasons": reasons,
@@ -478,9 +514,9 @@ class ColmapBackend:
         info["reliable"] = not warnings
         info["rotation_model"] = rinfo
         info["checks"] = figures
-        info["depth_hint"] = (
-            f"far shell of radius {cfg.rotation.shell_radius}: depth is not observable"
-        )
+        info["far_depth"] = (
+            cfg.rotation.shell_radius
+        )  # recon.depth uses it: depth is not observable
         return finish(model, video, "rotation_only", {**info, **figures})
 
     # --- COLMAP steps
@@ -512,18 +548,42 @@ class ColmapBackend:
         reader.camera_model = cfg.camera_model
         if masks is not None:
             reader.mask_path = str(mask_dir)
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.use_gpu = False
-        ext.num_threads = cfg.num_threads
-        ext.sift.max_num_features = cfg.max_features
-        pycolmap.extract_features(
-            str(db),
-            str(img_dir),
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=ext,
-            device=pycolmap.Device.cpu,
-        )
+        # Low-contrast footage gives few SIFT features at the default threshold: extract again
+        # with a lower one when the median image has fewer than min_features.
+        for threshold in (cfg.sift_peak_threshold, cfg.sift_low_peak_threshold):
+            if db.exists():
+                db.unlink()
+            ext = pycolmap.FeatureExtractionOptions()
+            ext.use_gpu = False
+            ext.num_threads = cfg.num_threads
+            ext.sift.max_num_features = cfg.max_features
+            ext.sift.peak_threshold = threshold
+            pycolmap.extract_features(
+                str(db),
+                str(img_dir),
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=ext,
+                device=pycolmap.Device.cpu,
+            )
+            database = pycolmap.Database.open(str(db))
+            try:
+                counts = [
+                    database.num_keypoints_for_image(im.image_id)
+                    for im in database.read_all_images()
+                ]
+            finally:
+                database.close()
+            stats = {
+                "peak_threshold": threshold,
+                "median_features": float(np.median(counts)) if counts else 0.0,
+            }
+            if (
+                stats["median_features"] >= cfg.min_features
+                or threshold <= cfg.sift_low_peak_threshold
+            ):
+                break
+        self.feature_stats = stats
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.overlap
         matching = pycolmap.FeatureMatchingOptions()
@@ -532,6 +592,53 @@ class ColmapBackend:
         pycolmap.match_sequential(
             str(db), matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+
+    def _focal_guess(self, db_path: Path, video: Video, cfg: CameraConfig) -> dict[str, Any]:
+        """Focal length from COLMAP's verified two-view geometries: the fundamental matrices of
+        the general pairs when they dominate (a translating camera), else the homographies of
+        the panoramic pairs (a rotating camera), else the prior 1.2 max(W, H)."""
+        import pycolmap
+
+        from recon.focal import focal_from_fundamentals, focal_from_homographies
+
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            _, geometries = db.read_two_view_geometries()
+        finally:
+            db.close()
+        C = pycolmap.TwoViewGeometryConfiguration
+        general = {int(C.CALIBRATED), int(C.UNCALIBRATED)}
+        panoramic = {int(C.PANORAMIC), int(C.PLANAR_OR_PANORAMIC)}
+        strong = [g for g in geometries if len(g.inlier_matches) >= cfg.focal_min_inliers]
+        Fs = [g.F for g in strong if g.F is not None and int(g.config) in general]
+        Hs = [g.H for g in strong if g.H is not None and int(g.config) in panoramic]
+        w, h = video.width, video.height
+        out: dict[str, Any] = {
+            "general_pairs": len(Fs),
+            "panoramic_pairs": len(Hs),
+            "pairs": len(geometries),
+        }
+        f_F, agreement = (
+            focal_from_fundamentals(Fs, w, h, cfg.rotation.focal_range)
+            if len(Fs) >= cfg.focal_min_pairs
+            else (float("nan"), 0.0)
+        )
+        out["fundamental_agreement"] = agreement
+        if len(Fs) >= len(Hs) and agreement >= cfg.focal_min_agreement:
+            out.update({"focal_px": f_F, "source": "fundamental matrices"})
+        elif len(Hs) >= cfg.focal_min_pairs and len(Hs) > len(Fs):
+            out.update(
+                {
+                    "focal_px": focal_from_homographies(Hs, w, h, cfg.rotation.focal_range),
+                    "source": "homographies",
+                }
+            )
+        else:
+            out.update(
+                {"focal_px": 1.2 * max(w, h), "source": "prior 1.2 max(W, H) (too few pairs)"}
+            )
+        out["f_over_w"] = out["focal_px"] / w
+        return out
 
     def _set_fixed_focal(self, db_path: Path, focal: float) -> None:
         import pycolmap
@@ -555,10 +662,11 @@ class ColmapBackend:
 
         db, img_dir = wd / "database.db", wd / "images"
         out = wd / f"sparse_{path}_{seed}"
+        k = 1
+        while out.exists():  # a path run again (another start focal length) keeps its own model
+            out, k = wd / f"sparse_{path}_{seed}_{k}", k + 1
         out.mkdir(parents=True, exist_ok=True)
         fixed = path == "fixed_focal"
-        if fixed:
-            self._set_fixed_focal(db, cfg.fixed_focal or 1.2 * max(video.width, video.height))
         if path in ("incremental", "fixed_focal"):
             opts = pycolmap.IncrementalPipelineOptions()
             opts.multiple_models = False
@@ -590,7 +698,12 @@ class ColmapBackend:
         ):
             self._pinhole_adjust(rec, cfg.verbose)
         notes: dict[str, Any] = {}
-        if fixed and cfg.release_focal_gain > 0 and rec.num_reg_images() >= 2 and rec.num_points3D() >= 50:
+        if (
+            fixed
+            and cfg.release_focal_gain > 0
+            and rec.num_reg_images() >= 2
+            and rec.num_points3D() >= 50
+        ):
             notes = self._release_focal(rec, video.width, cfg)
             rec = notes.pop("reconstruction", rec)
         model = reconstruction_to_model(rec, len(video))
@@ -660,23 +773,8 @@ def reconstruction_to_model(rec, n: int) -> Model:
         registered[i] = True
         K[i] = np.asarray(rec.cameras[img.camera_id].calibration_matrix(), dtype=np.float64)
         T[i, :3, :] = np.asarray(img.cam_from_world().matrix(), dtype=np.float64)
-    ids = sorted(rec.points3D.keys())
-    xyz = np.zeros((len(ids), 3))
-    rgb = np.zeros((len(ids), 3), np.uint8)
-    err = np.zeros(len(ids))
-    of, op, oxy = [], [], []
-    for p, pid in enumerate(ids):
-        pt = rec.points3D[pid]
-        xyz[p], rgb[p], err[p] = pt.xyz, pt.color, max(pt.error, 0.0)
-        for el in pt.track.elements:
-            if el.image_id in frame_of:
-                of.append(frame_of[el.image_id])
-                op.append(p)
-                oxy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
-    pts = SparsePoints(
-        xyz, rgb, err, np.array(of, np.int64), np.array(op, np.int64), np.array(oxy).reshape(-1, 2)
-    )
-    reproj = float(rec.compute_mean_reprojection_error()) if len(ids) else float("nan")
+    pts = points_from_reconstruction(rec, frame_of)
+    reproj = float(rec.compute_mean_reprojection_error()) if len(pts) else float("nan")
     return Model(K, T, registered, pts, 0.0, reproj)
 
 

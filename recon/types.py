@@ -23,11 +23,10 @@ class Video:
     gt_masks: np.ndarray | None = None  # [N, H, W] bool, True = dynamic
     source: str = ""  # where the frames came from
     fps: float | None = None
-    # Ground-truth masks at the source resolution (masks are scored there), when the frames were resized.
+    # Ground-truth masks at the source resolution (masks are scored there) and that resolution
+    # as (width, height); None when the frames were not resized.
     gt_masks_full: np.ndarray | None = None  # [N, H0, W0] bool
-    full_size: tuple[int, int] | None = (
-        None  # (width, height) of the source frames; None = same as frames
-    )
+    full_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
