@@ -29,7 +29,8 @@ from segmentation.features import FeatureConfig, WindowFeatures, window_features
 
 @dataclass
 class SynthDataConfig:
-    num_frames: int = 10  # frames per clip (one window)
+    num_frames: int = 10  # frames of the window taken from each clip
+    computed_lead_frames: int = 5  # clips with computed tracks start this many frames before the window
     grid: tuple[int, int] = (72, 40)  # ground-truth track queries in the reference frame (nx, ny)
     computed_tracks_share: float = 0.5  # clips whose tracks come from recon.tracks.compute_tracks
     estimated_depth_share: float = 0.3  # clips whose depth comes from recon.depth.estimate_depth
@@ -221,24 +222,28 @@ def make_training_window(
     from segmentation.backbone import semantic_maps
 
     rng = np.random.default_rng([seed, 7])
+    sources = available_sources()
+    computed = sources["compute_tracks"] and rng.random() < cfg.computed_tracks_share
+    # with computed tracks the window starts after the tracker's first re-seeding window, so its
+    # tracks mix long-lived ones and ones born at the window's reference frame, as in a long video
+    start = cfg.computed_lead_frames if computed else 0
     synth = dict(cfg.synthetic)
-    synth.setdefault("num_frames", cfg.num_frames)
+    synth["num_frames"] = cfg.num_frames + start
     clip = make_clip(seed, **synth)
     n = len(clip.video)
     W, H = clip.cameras.width, clip.cameras.height
     scale = W / 427.0
-    ref = min(n, feat_cfg.window) // 2
+    ref = start + min(n - start, feat_cfg.window) // 2
     masks = clip.video.gt_masks
-    sources = available_sources()
 
     # tracks
     track_src = "gt"
-    if sources["compute_tracks"] and rng.random() < cfg.computed_tracks_share:
+    flows: dict = {}  # flows shared by the track and depth stages, as in the pipeline
+    if computed:
         track_src = "computed"
         compute_tracks = _optional("recon.tracks", "compute_tracks")
-        tracks = compute_tracks(clip.video.frames)
-        frames = np.arange(min(n, feat_cfg.window))
-        label_all = _mask_labels(tracks, masks, frames)
+        tracks = compute_tracks(clip.video.frames, flows=flows)
+        label_all = _mask_labels(tracks, masks, np.arange(start, min(n, start + feat_cfg.window)))
     else:
         from recon.tracks import grid_points
 
@@ -269,10 +274,10 @@ def make_training_window(
     if cam_src == "rotation_only":
         # the pan fallback has no usable depth: a far shell of constant depth and low confidence
         depth_src = "shell"
-        depth = Depth(np.full(clip.depth.shape, 100.0, np.float32), np.full(clip.depth.shape, 0.1, np.float32))
+        depth = Depth(np.full(clip.depth.shape, 100.0, np.float32), np.zeros(clip.depth.shape, np.float32))
     elif depth_src == "estimated":
         estimate_depth = _optional("recon.depth", "estimate_depth")
-        depth = estimate_depth(clip.video.frames, cams, None)
+        depth = estimate_depth(clip.video.frames, cams, None, flows=flows)
     elif depth_src == "degraded":
         depth = degrade_depth(clip.depth, masks, rng)
     elif depth_src == "gt":
@@ -283,13 +288,14 @@ def make_training_window(
     sem = None
     if backbone is not None:
         sem = semantic_maps(backbone, torch.from_numpy(clip.video.frames), stride=feat_cfg.sem_stride).numpy()
-    wf: WindowFeatures = window_features(tracks, cams, depth, sem, 0, feat_cfg)
+    wf: WindowFeatures = window_features(tracks, cams, depth, sem, start, feat_cfg)
     info = {
         "seed": seed,
         "tracks": track_src,
         "cameras": cam_src,
         "depth": depth_src,
         "motion": clip.cameras.info.get("motion"),
+        "num_frames": n,
         "dynamic_share": float(label_all[wf.track_ids].mean()) if len(wf) else 0.0,
     }
     return TrainingWindow(wf.traj, wf.visible, wf.sem, label_all[wf.track_ids], wf.xy, wf.frames, wf.ref, info)

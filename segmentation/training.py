@@ -324,18 +324,15 @@ def pixel_validation(
         if len(w.label) == 0:
             continue
         seed = int(w.info["seed"])
-        synth = dict(cfg.data.synthetic)
-        synth.setdefault("num_frames", cfg.data.num_frames)
-        clip = make_clip(seed, **synth)
+        clip = make_clip(seed, **{**cfg.data.synthetic, "num_frames": int(w.info["num_frames"])})
         wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
         probs = classify_windows(model, [wf])
         n, h, wd = clip.video.gt_masks.shape
-        spacing = window_spacing([wf])
-        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * spacing) > cfg.threshold
-        gt = clip.video.gt_masks
+        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * window_spacing([wf]))[w.frames] > cfg.threshold
+        gt = clip.video.gt_masks[w.frames]
         coarse_m[seed] = sequence_metrics(coarse, gt)
         if refine:
-            ref = refine_masks(clip.video.frames, coarse, RegionSegmenter(rcfg), rcfg)
+            ref = refine_masks(clip.video.frames[w.frames], coarse, RegionSegmenter(rcfg), rcfg)
             refined_m[seed] = sequence_metrics(ref, gt)
     out: dict[str, Any] = {"clips": len(coarse_m), "coarse": mean_metrics(coarse_m)}
     if refine:

@@ -39,9 +39,8 @@ def test_committed_weights_classify_synthetic_validation_clips():
         w = make_training_window(seed, data_cfg, feat_cfg, backbone)
         wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
         probs = classify_windows(model, [wf])
-        clip = make_clip(seed, num_frames=data_cfg.num_frames, **data_cfg.synthetic)
+        clip = make_clip(seed, **{**data_cfg.synthetic, "num_frames": int(w.info["num_frames"])})
         n, h, wd = clip.video.gt_masks.shape
-        spacing = window_spacing([wf])
-        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * spacing) > 0.7
-        ious.append(sequence_metrics(coarse, clip.video.gt_masks)["iou"])
+        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * window_spacing([wf]))[w.frames] > 0.7
+        ious.append(sequence_metrics(coarse, clip.video.gt_masks[w.frames])["iou"])
     assert np.mean(ious) >= 70, ious
