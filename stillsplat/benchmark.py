@@ -25,7 +25,16 @@ import numpy as np
 from stillsplat.io import atomic_write_json, atomic_write_text, read_json
 
 ROOT = Path(__file__).resolve().parents[1]
-DAS3R_SPLIT = ["blackswan", "camel", "car-shadow", "dog", "horsejump-high", "motocross-jump", "parkour", "soapbox"]
+DAS3R_SPLIT = [
+    "blackswan",
+    "camel",
+    "car-shadow",
+    "dog",
+    "horsejump-high",
+    "motocross-jump",
+    "parkour",
+    "soapbox",
+]
 PAPER = {"das3r": {"psnr": 30.60, "ssim": 0.933}, "all": {"psnr": 28.90, "ssim": 0.903}}
 RUNS = ("pred", "gt", "none")
 
@@ -43,10 +52,14 @@ def _images(folder: Path) -> np.ndarray:
 
 
 def _masks(folder: Path) -> np.ndarray:
-    return np.stack([cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) > 127 for f in sorted(folder.glob("*.png"))])
+    return np.stack(
+        [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) > 127 for f in sorted(folder.glob("*.png"))]
+    )
 
 
-def run_sequence(spec: SceneSpec, out: Path, preset: str, overrides: list[str], quiet: bool = True) -> dict:
+def run_sequence(
+    spec: SceneSpec, out: Path, preset: str, overrides: list[str], quiet: bool = True
+) -> dict:
     """Three trainings of one scene and their comparison; returns the sequence's results."""
     import torch
 
@@ -54,31 +67,50 @@ def run_sequence(spec: SceneSpec, out: Path, preset: str, overrides: list[str], 
     from stillsplat.config import load_config
     from stillsplat.pipeline import PipelineConfig, run_pipeline
 
-    torch.set_num_threads(max(1, int(os.environ.get("STILLSPLAT_THREADS", torch.get_num_threads()))))
+    torch.set_num_threads(
+        max(1, int(os.environ.get("STILLSPLAT_THREADS", torch.get_num_threads())))
+    )
     timing = {}
     for mode in RUNS:
         cfg = load_config(PipelineConfig, preset, [*spec.overrides, *overrides, f"masks={mode}"])
         t0, c0 = time.perf_counter(), time.process_time()
         geometry = None if mode == "pred" else out / "pred"
         run_pipeline(spec.path, out / mode, cfg, quiet=quiet, geometry_from=geometry)
-        timing[mode] = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
+        timing[mode] = {
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "cpu_s": round(time.process_time() - c0, 1),
+        }
     renders = {m: torch.from_numpy(_images(out / m / "renders")).float() / 255 for m in RUNS}
     H, W = renders["gt"].shape[1:3]
     frames = _images_from_jpg(out / "pred" / "frames", W, H)
     gt_dyn = _masks(out / "gt" / "masks")
-    static = torch.from_numpy(~np.stack([cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0 for m in gt_dyn]))
+    static = torch.from_numpy(
+        ~np.stack(
+            [
+                cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+                for m in gt_dyn
+            ]
+        )
+    )
     frames_t = torch.from_numpy(frames).float() / 255
 
     def pair(a: str, b: str) -> dict:
         ps = [psnr(x, y) for x, y in zip(renders[a], renders[b])]
         ss = [float(ssim(x, y)) for x, y in zip(renders[a], renders[b])]
-        return {"psnr": round(float(np.mean(np.minimum(ps, 99.0))), 3), "ssim": round(float(np.mean(ss)), 4)}
+        return {
+            "psnr": round(float(np.mean(np.minimum(ps, 99.0))), 3),
+            "ssim": round(float(np.mean(ss)), 4),
+        }
 
     res = {
         "pred_vs_gt": pair("pred", "gt"),
         "none_vs_gt": pair("none", "gt"),
         "static_psnr": {
-            m: round(float(np.nanmean([psnr(r, f, s) for r, f, s in zip(renders[m], frames_t, static)])), 3) for m in RUNS
+            m: round(
+                float(np.nanmean([psnr(r, f, s) for r, f, s in zip(renders[m], frames_t, static)])),
+                3,
+            )
+            for m in RUNS
         },
         "frames": int(len(frames)),
         "train_size": [W, H],
@@ -96,7 +128,12 @@ def run_sequence(spec: SceneSpec, out: Path, preset: str, overrides: list[str], 
 def _images_from_jpg(folder: Path, W: int, H: int) -> np.ndarray:
     files = sorted(folder.glob("*.jpg"))
     imgs = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
-    return np.stack([cv2.resize(i, (W, H), interpolation=cv2.INTER_AREA) if i.shape[:2] != (H, W) else i for i in imgs])
+    return np.stack(
+        [
+            cv2.resize(i, (W, H), interpolation=cv2.INTER_AREA) if i.shape[:2] != (H, W) else i
+            for i in imgs
+        ]
+    )
 
 
 def _strip(out: Path, renders: dict, frames: np.ndarray, W: int, H: int) -> None:
@@ -107,7 +144,9 @@ def _strip(out: Path, renders: dict, frames: np.ndarray, W: int, H: int) -> None
     overlay = frames[i].copy()
     overlay[mask] = (0.45 * overlay[mask] + 0.55 * np.array([255, 40, 40])).astype(np.uint8)
     tiles = [frames[i], overlay] + [(renders[m][i].numpy() * 255).astype(np.uint8) for m in RUNS]
-    cv2.imwrite(str(out / "strip.jpg"), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(
+        str(out / "strip.jpg"), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR)
+    )
 
 
 def mean_results(per_seq: dict[str, dict]) -> dict:
@@ -131,7 +170,15 @@ def mean_results(per_seq: dict[str, dict]) -> dict:
     }
 
 
-def run_benchmark(specs: list[SceneSpec], out: Path, preset: str, overrides: list[str], backend: str = "local", ray_address: str | None = None, quiet: bool = True) -> dict:
+def run_benchmark(
+    specs: list[SceneSpec],
+    out: Path,
+    preset: str,
+    overrides: list[str],
+    backend: str = "local",
+    ray_address: str | None = None,
+    quiet: bool = True,
+) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     per_seq: dict[str, dict] = {}
@@ -140,17 +187,30 @@ def run_benchmark(specs: list[SceneSpec], out: Path, preset: str, overrides: lis
             import ray
         except ImportError as e:
             raise SystemExit("--backend ray needs Ray: pip install 'stillsplat[ray]'") from e
-        ray.init(address=ray_address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+        ray.init(
+            address=ray_address,
+            ignore_reinit_error=True,
+            include_dashboard=False,
+            log_to_driver=False,
+        )
         remote = ray.remote(num_cpus=1)(run_sequence)
         env = {"PYTHONPATH": str(ROOT)}
-        refs = {s.name: remote.options(runtime_env={"env_vars": env}).remote(s, out / "runs" / s.name, preset, overrides, quiet) for s in specs}
+        refs = {
+            s.name: remote.options(runtime_env={"env_vars": env}).remote(
+                s, out / "runs" / s.name, preset, overrides, quiet
+            )
+            for s in specs
+        }
         for name, ref in refs.items():
             per_seq[name] = ray.get(ref)
             print(f"{name}: pred vs GT {per_seq[name]['pred_vs_gt']}", flush=True)
     else:
         for s in specs:
             per_seq[s.name] = run_sequence(s, out / "runs" / s.name, preset, overrides, quiet)
-            print(f"{s.name}: pred vs GT {per_seq[s.name]['pred_vs_gt']}, none vs GT {per_seq[s.name]['none_vs_gt']}", flush=True)
+            print(
+                f"{s.name}: pred vs GT {per_seq[s.name]['pred_vs_gt']}, none vs GT {per_seq[s.name]['none_vs_gt']}",
+                flush=True,
+            )
     results = {
         "mean": mean_results(per_seq),
         "sequences": per_seq,
@@ -186,7 +246,9 @@ def write_reports(results: dict, out: Path, split: str) -> None:
         "# Static-scene reconstruction benchmark",
         "",
         f"Split: **{split}** ({len(results['sequences'])} sequences). Ours on DAVIS-2016; the paper's figures are on DAVIS-2017.",
-        f"Preset `{results['preset']}`: " + ", ".join(f"{k} {v}" for k, v in settings.items()) + ".",
+        f"Preset `{results['preset']}`: "
+        + ", ".join(f"{k} {v}" for k, v in settings.items())
+        + ".",
         "",
         "| method | PSNR vs GT-mask render | SSIM vs GT-mask render |",
         "|---|---|---|",
@@ -206,7 +268,11 @@ def write_reports(results: dict, out: Path, split: str) -> None:
             f"{s['none_vs_gt']['ssim']:.3f} | {sp['pred']:.2f} / {sp['gt']:.2f} / {sp['none']:.2f} | "
             f"{'' if iou is None else f'{iou:.1f}'} | {s.get('camera_path')} | {mins:.1f} |"
         )
-    lines += ["", f"Total wall time: {results['timing']['wall_s'] / 60:.1f} min ({results['timing']['backend']} backend).", ""]
+    lines += [
+        "",
+        f"Total wall time: {results['timing']['wall_s'] / 60:.1f} min ({results['timing']['backend']} backend).",
+        "",
+    ]
     atomic_write_text(out / "report.md", "\n".join(lines))
     _write_html(results, out, split, paper, lines)
 
@@ -233,23 +299,55 @@ def _write_html(results: dict, out: Path, split: str, paper: dict, md_lines: lis
     plt.close(fig)
     body = "<pre>" + html.escape("\n".join(md_lines)) + "</pre>"
     body += '<p><img src="psnr_per_sequence.png" alt="per-sequence PSNR"></p>'
-    body += "<h2>input | predicted mask | predicted-mask render | GT-mask render | no-mask render</h2>"
+    body += (
+        "<h2>input | predicted mask | predicted-mask render | GT-mask render | no-mask render</h2>"
+    )
     for n in names:
         strip = Path("runs") / n / "strip.jpg"
         if (out / strip).is_file():
-            body += f'<h3>{html.escape(n)}</h3><img src="{strip.as_posix()}" style="max-width:100%">'
-    atomic_write_text(out / "report.html", f"<!doctype html><meta charset=utf-8><title>stillsplat recon benchmark</title><body>{body}</body>")
+            body += (
+                f'<h3>{html.escape(n)}</h3><img src="{strip.as_posix()}" style="max-width:100%">'
+            )
+    atomic_write_text(
+        out / "report.html",
+        f"<!doctype html><meta charset=utf-8><title>stillsplat recon benchmark</title><body>{body}</body>",
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--davis-root", type=Path, default=os.environ.get("DAVIS_ROOT"), help="DAVIS root (default $DAVIS_ROOT)")
-    p.add_argument("--split", choices=["das3r", "all"], default="das3r", help="DAS3R's 8 sequences, or every sequence found")
+    p.add_argument(
+        "--davis-root",
+        type=Path,
+        default=os.environ.get("DAVIS_ROOT"),
+        help="DAVIS root (default $DAVIS_ROOT)",
+    )
+    p.add_argument(
+        "--split",
+        choices=["das3r", "all"],
+        default="das3r",
+        help="DAS3R's 8 sequences, or every sequence found",
+    )
     p.add_argument("--sequences", help="comma-separated sequences (overrides --split)")
-    p.add_argument("--preset", default="fast", help="configs/<preset>.yaml (fast, default, quality) or a YAML path")
+    p.add_argument(
+        "--preset",
+        default="fast",
+        help="configs/<preset>.yaml (fast, default, quality) or a YAML path",
+    )
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--backend", choices=["local", "ray"], default="local")
-    p.add_argument("--ray-address", default=None, help="address of an existing Ray cluster (default: start a local one)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="address of an existing Ray cluster (default: start a local one)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override (repeatable)",
+    )
     p.add_argument("--verbose", action="store_true", help="show the pipeline's progress")
 
 
@@ -278,11 +376,25 @@ def run(args: argparse.Namespace) -> None:
         names = available
     missing = [n for n in names if n not in available]
     if missing or not names:
-        raise SystemExit(f"sequences {missing or names} not found under {root}/JPEGImages/480p (have {available})")
+        raise SystemExit(
+            f"sequences {missing or names} not found under {root}/JPEGImages/480p (have {available})"
+        )
     specs = [SceneSpec(n, str(root), [f"scene.sequence={n}"]) for n in names]
     preset = resolve_preset(args.preset)
-    results = run_benchmark(specs, args.out, preset, args.overrides, args.backend, args.ray_address, quiet=not args.verbose)
-    write_reports(results, args.out, "das3r" if (args.split == "das3r" and not args.sequences) else "all")
+    results = run_benchmark(
+        specs,
+        args.out,
+        preset,
+        args.overrides,
+        args.backend,
+        args.ray_address,
+        quiet=not args.verbose,
+    )
+    write_reports(
+        results, args.out, "das3r" if (args.split == "das3r" and not args.sequences) else "all"
+    )
     m = results["mean"]
-    print(f"mean pred vs GT: PSNR {m['pred_vs_gt']['psnr']:.2f} SSIM {m['pred_vs_gt']['ssim']:.3f}; "
-          f"none vs GT: PSNR {m['none_vs_gt']['psnr']:.2f}; wrote {args.out / 'report.md'}")
+    print(
+        f"mean pred vs GT: PSNR {m['pred_vs_gt']['psnr']:.2f} SSIM {m['pred_vs_gt']['ssim']:.3f}; "
+        f"none vs GT: PSNR {m['none_vs_gt']['psnr']:.2f}; wrote {args.out / 'report.md'}"
+    )

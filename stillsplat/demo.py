@@ -7,42 +7,44 @@ mask metrics against the exact dynamic masks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
 from pathlib import Path
 
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
+from stillsplat.config import to_dict
 from stillsplat.io import atomic_write_json, read_json
 from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
 
 
-@dataclass
-class DemoScene:
-    """The demo clip: a translating camera (so depth is observable) and a few moving objects."""
-
-    num_frames: int = 24
-    camera_motion: str = "orbit"
-    num_objects: int = 2
-    synthetic: dict = field(default_factory=dict)  # further SyntheticConfig fields
-
-
-def run_demo(out: str | Path, cfg: PipelineConfig, *, force: bool = False, quiet: bool = False, scene: DemoScene | None = None) -> dict:
+def run_demo(
+    out: str | Path, cfg: PipelineConfig, *, force: bool = False, quiet: bool = False
+) -> dict:
+    """Generate the demo clip (deterministic in cfg.seed), reconstruct it, add the truth metrics."""
     out = Path(out)
-    scene = scene or DemoScene()
+    d = cfg.demo
+    width = cfg.scene.width or 427
+    height = d.height or int(round(width * 240 / 427))
     scfg = SyntheticConfig(
-        width=cfg.scene.width or 427,
-        height=int(round((cfg.scene.width or 427) * 240 / 427)),
-        num_frames=scene.num_frames,
-        camera_motion=scene.camera_motion,
-        num_objects=scene.num_objects,
-        **scene.synthetic,
+        width=width,
+        height=height,
+        num_frames=d.num_frames,
+        camera_motion=d.camera_motion,
+        num_objects=d.num_objects,
     )
     clip = make_clip(cfg.seed, scfg)
     scene_dir = out / "input"
-    if force or not (scene_dir / "images").is_dir():
+    marker = {"seed": cfg.seed, **to_dict(scfg)}
+    previous = read_json(scene_dir / "demo.json") if (scene_dir / "demo.json").is_file() else None
+    if force or previous != json.loads(json.dumps(marker)):
         write_clip(clip, scene_dir)
+        atomic_write_json(scene_dir / "demo.json", marker)
     run_pipeline(scene_dir, out, cfg, force=force, quiet=quiet)
     metrics = read_json(out / "metrics.json")
     metrics.update(static_truth_metrics(out, clip.static_frames))
-    metrics["demo"] = {"seed": cfg.seed, "motion": clip.info.get("motion", scene.camera_motion), "frames": scene.num_frames}
+    metrics["demo"] = {
+        "seed": cfg.seed,
+        "motion": clip.info.get("motion", d.camera_motion),
+        "frames": d.num_frames,
+    }
     atomic_write_json(out / "metrics.json", metrics)
     return metrics

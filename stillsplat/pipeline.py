@@ -38,7 +38,13 @@ from splatting.init import InitConfig, init_from_depth
 from splatting.losses import psnr, ssim
 from splatting.train import TrainConfig, TrainViews, render_views, train
 from stillsplat.config import save_config, to_dict
-from stillsplat.io import atomic_dir, atomic_save_npz, atomic_write_image, atomic_write_json, read_json
+from stillsplat.io import (
+    atomic_dir,
+    atomic_save_npz,
+    atomic_write_image,
+    atomic_write_json,
+    read_json,
+)
 from stillsplat.stages import StageRunner, fingerprint
 
 MaskMode = Literal["pred", "gt", "none"]
@@ -55,9 +61,20 @@ class SplatConfig:
 
 
 @dataclass
+class DemoConfig:
+    """The built-in example scene of ``reconstruct.py --demo`` (see stillsplat/demo.py)."""
+
+    num_frames: int = 24
+    camera_motion: str = "orbit"  # a translating camera, so that depth is observable
+    num_objects: int = 2
+    height: int = 0  # 0 = 240/427 of the working width
+
+
+@dataclass
 class PipelineConfig:
     masks: str = "pred"  # pred | gt | none (plain 3DGS)
     seed: int = 0
+    demo: DemoConfig = field(default_factory=DemoConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     tracks: TrackConfig = field(default_factory=TrackConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
@@ -162,7 +179,9 @@ class Pipeline:
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
-        fp = fingerprint("frames", str(self.scene_path.resolve()), stage_config(self.cfg.scene), video.names)
+        fp = fingerprint(
+            "frames", str(self.scene_path.resolve()), stage_config(self.cfg.scene), video.names
+        )
         self.fp["frames"] = fp
         self._scene = scene
 
@@ -175,7 +194,9 @@ class Pipeline:
                     "names": video.names,
                     "width": video.width,
                     "height": video.height,
-                    "full_size": list(video.full_size) if video.full_size else [video.width, video.height],
+                    "full_size": list(video.full_size)
+                    if video.full_size
+                    else [video.width, video.height],
                     "has_gt_masks": video.gt_masks is not None,
                     "notes": scene.notes,
                 },
@@ -193,21 +214,27 @@ class Pipeline:
         for f in files:
             s, d = src / f, self.out / f
             if not s.exists():
-                raise PipelineError(f"--geometry-from {src}: {s} is missing; run the pipeline there first")
+                raise PipelineError(
+                    f"--geometry-from {src}: {s} is missing; run the pipeline there first"
+                )
             if d.exists():
                 shutil.rmtree(d) if d.is_dir() else d.unlink()
             shutil.copytree(s, d) if s.is_dir() else shutil.copy2(s, d)
         return True
 
     def stage_tracks(self, video: Video) -> Tracks:
-        fp = fingerprint("tracks", self.fp["frames"], stage_config(self.cfg.tracks), str(self.geometry_from))
+        fp = fingerprint(
+            "tracks", self.fp["frames"], stage_config(self.cfg.tracks), str(self.geometry_from)
+        )
         self.fp["tracks"] = fp
         path = self.out / "tracks.npz"
 
         def run() -> dict:
             if self._geometry_source("tracks", ["tracks.npz"]):
                 return {"copied_from": str(self.geometry_from)}
-            tr = compute_tracks(video.frames, self.cfg.tracks, flows=self.flows, progress=not self.quiet)
+            tr = compute_tracks(
+                video.frames, self.cfg.tracks, flows=self.flows, progress=not self.quiet
+            )
             atomic_save_npz(path, xy=tr.xy, visible=tr.visible)
             return {"tracks": int(tr.xy.shape[1])}
 
@@ -217,7 +244,13 @@ class Pipeline:
 
     def stage_cameras(self, video: Video) -> tuple[Cameras, SparsePoints]:
         use_gt = self.cfg.masks == "gt" and self.geometry_from is None
-        fp = fingerprint("cameras", self.fp["frames"], stage_config(self.cfg.cameras), use_gt, str(self.geometry_from))
+        fp = fingerprint(
+            "cameras",
+            self.fp["frames"],
+            stage_config(self.cfg.cameras),
+            use_gt,
+            str(self.geometry_from),
+        )
         self.fp["cameras"] = fp
         files = [self.out / "cameras.json", self.out / "points.npz", self.out / "colmap"]
 
@@ -230,7 +263,9 @@ class Pipeline:
                 cams.info.setdefault("path", "colmap_model")
             else:
                 masks = video.gt_masks if use_gt else None
-                cams, pts = estimate_cameras(video, self.cfg.cameras, masks=masks, progress=not self.quiet)
+                cams, pts = estimate_cameras(
+                    video, self.cfg.cameras, masks=masks, progress=not self.quiet
+                )
             from recon.colmap_io import write_colmap_text
 
             cams.save(self.out / "cameras.json")
@@ -246,7 +281,9 @@ class Pipeline:
         return cams, pts
 
     def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
-        fp = fingerprint("depth", self.fp["cameras"], self.fp["tracks"], stage_config(self.cfg.depth))
+        fp = fingerprint(
+            "depth", self.fp["cameras"], self.fp["tracks"], stage_config(self.cfg.depth)
+        )
         self.fp["depth"] = fp
         path = self.out / "depth.npz"
 
@@ -255,11 +292,18 @@ class Pipeline:
                 return {"copied_from": str(self.geometry_from)}
             same_flow = self.cfg.depth.flow == self.cfg.tracks.flow
             flows = self.flows if same_flow else None
-            d = estimate_depth(video.frames, cameras, self.cfg.depth, flows=flows, progress=not self.quiet)
+            d = estimate_depth(
+                video.frames, cameras, self.cfg.depth, flows=flows, progress=not self.quiet
+            )
             self.flows.clear()
-            atomic_save_npz(path, depth=d.depth.astype(np.float32), confidence=d.confidence.astype(np.float32))
+            atomic_save_npz(
+                path, depth=d.depth.astype(np.float32), confidence=d.confidence.astype(np.float32)
+            )
             valid = d.depth > 0
-            return {"valid_frac": float(valid.mean()), "mean_confidence": float(d.confidence[valid].mean()) if valid.any() else 0.0}
+            return {
+                "valid_frac": float(valid.mean()),
+                "mean_confidence": float(d.confidence[valid].mean()) if valid.any() else 0.0,
+            }
 
         self.runner.run("depth", fp, [path], run)
         with np.load(path) as d:
@@ -283,8 +327,12 @@ class Pipeline:
             else:
                 m = Masks(coarse=np.zeros((n, H, W), np.float32), final=np.zeros((n, H, W), bool))
             _write_frames(self.out / "masks", m.final, ".png")
-            _write_frames(self.out / "masks_coarse", (np.clip(m.coarse, 0, 1) * 255).astype(np.uint8), ".png")
-            atomic_save_npz(self.out / "masks.npz", coarse=m.coarse.astype(np.float16), final=m.final)
+            _write_frames(
+                self.out / "masks_coarse", (np.clip(m.coarse, 0, 1) * 255).astype(np.uint8), ".png"
+            )
+            atomic_save_npz(
+                self.out / "masks.npz", coarse=m.coarse.astype(np.float16), final=m.final
+            )
             return {"mode": mode, "dynamic_frac": float(m.final.mean())}
 
         self.runner.run("masks", fp, files, run)
@@ -297,7 +345,9 @@ class Pipeline:
         h = int(round(video.height * w / video.width))
         return w, h
 
-    def stage_splat(self, video: Video, cameras: Cameras, points: SparsePoints, depth: Depth, masks: Masks) -> None:
+    def stage_splat(
+        self, video: Video, cameras: Cameras, points: SparsePoints, depth: Depth, masks: Masks
+    ) -> None:
         sc = self.cfg.splat
         fp = fingerprint("splat", self.fp["masks"], stage_config(sc), self.cfg.seed)
         self.fp["splat"] = fp
@@ -309,12 +359,25 @@ class Pipeline:
             W, H = self._train_size(video)
             cams = cameras.scaled(W, H)
             frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA)
-            dyn = _dilate(_resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0, sc.mask_dilate_px)
+            dyn = _dilate(
+                _resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0,
+                sc.mask_dilate_px,
+            )
             static = (~dyn).astype(np.float32)
             dep = _resize_stack(depth.depth, W, H, cv2.INTER_NEAREST)
             conf = _resize_stack(depth.confidence, W, H, cv2.INTER_NEAREST)
             extra = (points.xyz, points.rgb) if sc.use_sparse_points and len(points.xyz) else None
-            params = init_from_depth(frames, dep, conf, cams.K, cams.T_cam_world, static, sc.init, seed=self.cfg.seed, extra_points=extra)
+            params = init_from_depth(
+                frames,
+                dep,
+                conf,
+                cams.K,
+                cams.T_cam_world,
+                static,
+                sc.init,
+                seed=self.cfg.seed,
+                extra_points=extra,
+            )
             ids = list(range(0, len(video), max(1, sc.frame_stride)))
             views = TrainViews(
                 images=torch.from_numpy(frames[ids]).float() / 255.0,
@@ -327,7 +390,14 @@ class Pipeline:
             res = train(params, views, tcfg, checkpoint=ckpt, progress=not self.quiet, desc="splat")
             save_ply(res.params, path)
             if tcfg.pose_refine:
-                refined = Cameras(cams.K, res.T_cam_world.double().numpy(), W, H, cams.names, {**cams.info, "pose_refined": True})
+                refined = Cameras(
+                    cams.K,
+                    res.T_cam_world.double().numpy(),
+                    W,
+                    H,
+                    cams.names,
+                    {**cams.info, "pose_refined": True},
+                )
                 refined.scaled(video.width, video.height).save(self.out / "cameras_refined.json")
             ckpt.unlink(missing_ok=True)
             return {
@@ -375,26 +445,46 @@ class Pipeline:
         W, H = self._train_size_from(cameras)
         renders = _read_images(self.out / "renders", n, ".png").astype(np.float32) / 255.0
         frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA).astype(np.float32) / 255.0
-        metrics: dict[str, Any] = {"scene": str(self.scene_path), "frames": n, "masks": self.cfg.masks}
-        metrics["stages"] = {k: {x: v[x] for x in ("wall_s", "cpu_s", "peak_rss_mb")} for k, v in self.runner.records.items()}
+        metrics: dict[str, Any] = {
+            "scene": str(self.scene_path),
+            "frames": n,
+            "masks": self.cfg.masks,
+        }
+        metrics["stages"] = {
+            k: {x: v[x] for x in ("wall_s", "cpu_s", "peak_rss_mb")}
+            for k, v in self.runner.records.items()
+        }
         metrics["total_wall_s"] = round(sum(v["wall_s"] for v in metrics["stages"].values()), 2)
         metrics["total_cpu_s"] = round(sum(v["cpu_s"] for v in metrics["stages"].values()), 2)
         metrics["peak_rss_mb"] = max(v["peak_rss_mb"] for v in metrics["stages"].values())
         splat = self.runner.records.get("splat", {}).get("info", {})
         metrics["training_curve"] = splat.get("curve", [])
         metrics["gaussians"] = splat.get("gaussians")
-        metrics["cameras"] = {k: cameras.info.get(k) for k in ("path", "reason", "checks", "f_over_w", "registered") if k in cameras.info}
+        metrics["cameras"] = {
+            k: cameras.info.get(k)
+            for k in ("path", "reason", "checks", "f_over_w", "registered")
+            if k in cameras.info
+        }
         # photometric agreement with the input on static pixels (GT-static when known)
         static_src = video.gt_masks if video.gt_masks is not None else masks.final
         static = ~(_resize_stack(static_src.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
         t_r, t_f, t_m = (torch.from_numpy(x) for x in (renders, frames, static))
-        metrics["psnr_static_vs_input"] = round(float(np.nanmean([psnr(r, f, m) for r, f, m in zip(t_r, t_f, t_m)])), 3)
+        metrics["psnr_static_vs_input"] = round(
+            float(np.nanmean([psnr(r, f, m) for r, f, m in zip(t_r, t_f, t_m)])), 3
+        )
         metrics["static_pixels"] = "gt" if video.gt_masks is not None else "predicted"
         if video.gt_masks is not None and self.cfg.masks == "pred":
             gt_full = video.masks_for_scoring
             size = (gt_full.shape[2], gt_full.shape[1])
-            pred_full = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks.final])
-            coarse_full = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_LINEAR) for c in masks.coarse])
+            pred_full = np.stack(
+                [
+                    cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+                    for m in masks.final
+                ]
+            )
+            coarse_full = np.stack(
+                [cv2.resize(c, size, interpolation=cv2.INTER_LINEAR) for c in masks.coarse]
+            )
             metrics["mask_metrics"] = {
                 "refined": sequence_metrics(pred_full, gt_full),
                 "coarse": sequence_metrics(coarse_full > self.cfg.segmentation.threshold, gt_full),

@@ -74,7 +74,9 @@ class StageRunner:
         """Run ``fn`` unless stage ``name`` is already done with fingerprint ``fp``; returns its record."""
         if not self.force and self.is_done(name, fp, outputs):
             rec = self.records[name]
-            self.log(f"[{name}] reusing finished stage ({rec.get('wall_s', 0):.1f} s when computed)")
+            self.log(
+                f"[{name}] reusing finished stage ({rec.get('wall_s', 0):.1f} s when computed)"
+            )
             return rec
         self.records.pop(name, None)
         self._save()
@@ -91,5 +93,7 @@ class StageRunner:
         }
         self.records[name] = rec
         self._save()
-        self.log(f"[{name}] done in {rec['wall_s']:.1f} s ({rec['cpu_s']:.1f} CPU-s, peak RSS {rec['peak_rss_mb']:.0f} MB)")
+        self.log(
+            f"[{name}] done in {rec['wall_s']:.1f} s ({rec['cpu_s']:.1f} CPU-s, peak RSS {rec['peak_rss_mb']:.0f} MB)"
+        )
         return rec

@@ -108,7 +108,9 @@ def summary_markdown(scene: ViewerScene, shown: int | None = None) -> str:
         rows.append(("judged dynamic", f"{s.num_dynamic_in_file:,} (staticness < {DYNAMIC_BELOW})"))
     rows.append(("shown", f"{shown:,}"))
     if scene.cameras is not None:
-        rows.append(("cameras", f"{len(scene.cameras):,} ({scene.cameras.width}x{scene.cameras.height})"))
+        rows.append(
+            ("cameras", f"{len(scene.cameras):,} ({scene.cameras.width}x{scene.cameras.height})")
+        )
     for kind, label in (("frame", "frames"), ("mask", "masks"), ("render", "renders")):
         if kind in scene.thumbnails:
             rows.append((label, f"{sum(t is not None for t in scene.thumbnails[kind]):,}"))
@@ -119,14 +121,20 @@ def summary_markdown(scene: ViewerScene, shown: int | None = None) -> str:
     notes = []
     drawable = s.num_in_file - s.num_invalid - s.num_transparent
     if shown < drawable:
-        more = "raise --max-splats to show more" if shown == len(s) else "the slider above shows more"
-        notes.append(f"Level of detail: showing {shown:,} of {drawable:,} Gaussians (random subsample); {more}.")
+        more = (
+            "raise --max-splats to show more" if shown == len(s) else "the slider above shows more"
+        )
+        notes.append(
+            f"Level of detail: showing {shown:,} of {drawable:,} Gaussians (random subsample); {more}."
+        )
     if s.num_invalid:
         notes.append(f"{s.num_invalid:,} Gaussians with non-finite values are not shown.")
     if s.num_transparent:
         notes.append(f"{s.num_transparent:,} Gaussians with opacity < 1/255 are not shown.")
     if s.num_clamped:
-        notes.append(f"{s.num_clamped:,} Gaussians had their size clamped to what the viewer can draw.")
+        notes.append(
+            f"{s.num_clamped:,} Gaussians had their size clamped to what the viewer can draw."
+        )
     notes += [n[0].upper() + n[1:] + ("" if n.endswith(".") else ".") for n in scene.notes]
     if notes:
         lines += [""] + [f"- {_esc(n)}" for n in notes]
@@ -159,7 +167,9 @@ class Viewer:
 
         self.scene = scene
         self.config = config or ViewerConfig()
-        self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=self.config.verbose)
+        self.server = viser.ViserServer(
+            host=self.config.host, port=self.config.port, verbose=self.config.verbose
+        )
         self._lock = threading.Lock()
         self._order = np.random.default_rng(self.config.seed).permutation(len(scene.splats))
         self.static_splats: Any = None
@@ -190,10 +200,17 @@ class Viewer:
         self.shown = shown
         keep = np.zeros(len(s), bool)
         keep[self._order[:shown]] = True
-        for name, sel, dynamic in (("static", keep & ~s.dynamic, False), ("dynamic", keep & s.dynamic, True)):
+        for name, sel, dynamic in (
+            ("static", keep & ~s.dynamic, False),
+            ("dynamic", keep & s.dynamic, True),
+        ):
             if not sel.any():
                 continue
-            rgbs = np.broadcast_to(np.asarray(DYNAMIC_RGB, np.float32), (int(sel.sum()), 3)) if dynamic else s.rgbs[sel]
+            rgbs = (
+                np.broadcast_to(np.asarray(DYNAMIC_RGB, np.float32), (int(sel.sum()), 3))
+                if dynamic
+                else s.rgbs[sel]
+            )
             handle = self.server.scene.add_gaussian_splats(
                 f"/splats/{name}",
                 centers=s.centers[sel],
@@ -248,7 +265,9 @@ class Viewer:
             return
         step = max(1, math.ceil(len(cams) / self.config.max_frustums))
         for i in range(0, len(cams), step):
-            self._frustums[i] = self._add_frustum(f"/cameras/{i:05d}", i, color=FRUSTUM_RGB, scale=self._frustum_scale())
+            self._frustums[i] = self._add_frustum(
+                f"/cameras/{i:05d}", i, color=FRUSTUM_RGB, scale=self._frustum_scale()
+            )
         self._select(int(self.frame.value))
 
     def _refresh_frustums(self) -> None:
@@ -285,7 +304,9 @@ class Viewer:
             R, C = camera_pose(sc.cameras, 0)
             d = look_distance(sc.splats, R, C, fallback=sc.radius)
             cam.fov = vertical_fov(sc.cameras, 0)
-            cam.position = tuple(C - R[:, 2] * (INITIAL_PULL_BACK * d) + sc.up * (0.25 * INITIAL_PULL_BACK * d))
+            cam.position = tuple(
+                C - R[:, 2] * (INITIAL_PULL_BACK * d) + sc.up * (0.25 * INITIAL_PULL_BACK * d)
+            )
             cam.look_at = tuple(C + R[:, 2] * d)
         else:
             forward = np.cross(sc.up, [1.0, 0.0, 0.0])  # +z when up is -y
@@ -321,7 +342,9 @@ class Viewer:
         gui.configure_theme(control_width="large")
         s = sc.splats
         with gui.add_folder("Show"):
-            self.show_static = gui.add_checkbox("Static Gaussians", True, disabled=not (~s.dynamic).any())
+            self.show_static = gui.add_checkbox(
+                "Static Gaussians", True, disabled=not (~s.dynamic).any()
+            )
             has_dynamic = bool(s.dynamic.any())
             self.show_dynamic = gui.add_checkbox(
                 "Dynamic Gaussians",
@@ -341,23 +364,35 @@ class Viewer:
                 hint="fewer keeps a slow browser responsive (a random subset)",
             )
             self.show_points = gui.add_checkbox("SfM points", False, disabled=self.points is None)
-            self.show_frustums = gui.add_checkbox("Camera frustums", sc.cameras is not None, disabled=sc.cameras is None)
+            self.show_frustums = gui.add_checkbox(
+                "Camera frustums", sc.cameras is not None, disabled=sc.cameras is None
+            )
         self._add_splats(len(s))
         modes = available_image_modes(sc)
         n = len(sc.cameras) if sc.cameras is not None else 1
         with gui.add_folder("Frames", visible=sc.cameras is not None):
-            self.image_mode = gui.add_dropdown("Frustum images", tuple(modes), initial_value=modes[0])
+            self.image_mode = gui.add_dropdown(
+                "Frustum images", tuple(modes), initial_value=modes[0]
+            )
             self.frame = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0, disabled=n < 2)
-            self.follow = gui.add_checkbox("View through frame", False, hint="move the view with the slider")
+            self.follow = gui.add_checkbox(
+                "View through frame", False, hint="move the view with the slider"
+            )
             self.go = gui.add_button("Go to frame's camera", hint="or click a frustum")
-            self.preview = gui.add_image(np.zeros((2, 2, 3), np.uint8), label="selected frame", visible=False)
+            self.preview = gui.add_image(
+                np.zeros((2, 2, 3), np.uint8), label="selected frame", visible=False
+            )
         with gui.add_folder("Scene"):
             self.info = gui.add_markdown(summary_markdown(sc))
         if sc.metrics:
             with gui.add_folder("metrics.json"):
                 self.metrics = gui.add_markdown(metrics_markdown(sc.metrics))
 
-        for box, node in ((self.show_static, "static_splats"), (self.show_dynamic, "dynamic_splats"), (self.show_points, "points")):
+        for box, node in (
+            (self.show_static, "static_splats"),
+            (self.show_dynamic, "dynamic_splats"),
+            (self.show_points, "points"),
+        ):
             self._bind_visibility(box, node)
 
         @self.num_shown.on_update

@@ -34,7 +34,9 @@ from stillsplat.viewer.synthetic import synthetic_scene
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="folder for results.json and report.md")
     parser.add_argument("--sizes", default="200000,12000", help="comma-separated Gaussian counts")
-    parser.add_argument("--no-browser", action="store_true", help="measure loading and scene building only")
+    parser.add_argument(
+        "--no-browser", action="store_true", help="measure loading and scene building only"
+    )
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for a frame")
 
 
@@ -82,7 +84,9 @@ def measure(ply: Path, timeout_s: float, use_browser: bool) -> dict[str, Any]:
     try:
         if use_browser:
             cpu_before = descendants_cpu_s() or 0.0
-            with browser.headless_page(viewer.url, width=1280, height=720, timeout_s=timeout_s) as page:
+            with browser.headless_page(
+                viewer.url, width=1280, height=720, timeout_s=timeout_s
+            ) as page:
                 page.add_style_tag(content=browser.HIDE_NOTICES_CSS)
                 client = browser.wait_for_client(viewer.server, timeout_s=timeout_s)
                 row["connected_wall_s"] = time.monotonic() - w0
@@ -93,7 +97,9 @@ def measure(ply: Path, timeout_s: float, use_browser: bool) -> dict[str, Any]:
                     time.sleep(0.25)
                 row["first_frame_wall_s"] = time.monotonic() - w0
                 row["first_frame_coverage"] = cov
-                client.camera.position = client.camera.position + 0.05 * scene.radius * np.array([1.0, 0.0, 0.0])
+                client.camera.position = client.camera.position + 0.05 * scene.radius * np.array(
+                    [1.0, 0.0, 0.0]
+                )
                 row["fps_after_move"] = float(page.evaluate(FPS_JS, 5000))
                 cpu_after = descendants_cpu_s()
                 if cpu_after is not None:
@@ -125,7 +131,10 @@ def report_md(results: dict[str, Any]) -> str:
         "|" + "---|" * len(cols),
     ]
     for row in results["rows"]:
-        cells = [f"{row[k]:,}" if isinstance(row.get(k), int) else f"{row[k]:.2f}" if k in row else "-" for k, _ in cols]
+        cells = [
+            f"{row[k]:,}" if isinstance(row.get(k), int) else f"{row[k]:.2f}" if k in row else "-"
+            for k, _ in cols
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -141,11 +150,18 @@ def run(args: argparse.Namespace) -> None:
         ply = out / f"synthetic_{size}.ply"
         params, _ = synthetic_scene(size)
         save_ply(params, ply)
-        row = {"gaussians": size, "ply_mb": ply.stat().st_size / 1e6, **measure(ply, args.timeout, use_browser)}
+        row = {
+            "gaussians": size,
+            "ply_mb": ply.stat().st_size / 1e6,
+            **measure(ply, args.timeout, use_browser),
+        }
         ply.unlink()
         rows.append(row)
         print({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()})
-    results = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}", "rows": rows}
+    results = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+        "rows": rows,
+    }
     atomic_write_json(out / "results.json", results)
     atomic_write_text(out / "report.md", report_md(results))
     print(f"wrote {out / 'results.json'} and {out / 'report.md'}")

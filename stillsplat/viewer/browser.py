@@ -30,7 +30,9 @@ CHROMIUM_FLAGS = (
     "--disable-sync",
 )
 # hides viser's "software WebGL detected" notice in screenshots
-HIDE_NOTICES_CSS = ".mantine-Notifications-root, .mantine-Notification-root { display: none !important; }"
+HIDE_NOTICES_CSS = (
+    ".mantine-Notifications-root, .mantine-Notification-root { display: none !important; }"
+)
 
 
 def find_chromium() -> str | None:
@@ -64,7 +66,9 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 @contextlib.contextmanager
-def headless_page(url: str, *, width: int = 1280, height: int = 800, timeout_s: float = 60.0) -> Iterator[Any]:
+def headless_page(
+    url: str, *, width: int = 1280, height: int = 800, timeout_s: float = 60.0
+) -> Iterator[Any]:
     """A playwright page of headless Chromium showing ``url``, its canvas present and "Connected"."""
     from playwright.sync_api import sync_playwright
 
@@ -73,7 +77,9 @@ def headless_page(url: str, *, width: int = 1280, height: int = 800, timeout_s: 
         raise RuntimeError(reason)
     ms = timeout_s * 1000.0
     with sync_playwright() as p:  # playwright gives the browser a fresh, empty profile
-        browser = p.chromium.launch(executable_path=find_chromium(), headless=True, args=list(CHROMIUM_FLAGS), timeout=ms)
+        browser = p.chromium.launch(
+            executable_path=find_chromium(), headless=True, args=list(CHROMIUM_FLAGS), timeout=ms
+        )
         try:
             page = browser.new_page(viewport={"width": width, "height": height})
             page.set_default_timeout(ms)
@@ -128,7 +134,9 @@ def wait_for_render(
             return last
         time.sleep(0.2)
     got = "no frame" if last is None else f"last coverage {coverage(last):.3f}"
-    raise TimeoutError(f"the browser did not render the expected frame within {timeout_s:.0f} s ({got})")
+    raise TimeoutError(
+        f"the browser did not render the expected frame within {timeout_s:.0f} s ({got})"
+    )
 
 
 PANEL_WIDTH = 420  # viser's control panel on the right of the page, left out of page coverage
@@ -148,14 +156,20 @@ def page_coverage(page: Any, *, timeout_s: float = 60.0) -> tuple[float, np.ndar
     return float((region.min(axis=2) < 235).mean()), img
 
 
-def wait_for_page_frame(page: Any, *, min_coverage: float = 0.02, timeout_s: float = 180.0) -> float:
+def wait_for_page_frame(
+    page: Any, *, min_coverage: float = 0.02, timeout_s: float = 180.0
+) -> float:
     """Wait until the page shows a drawn scene that has settled: coverage >= ``min_coverage`` and
     two screenshots 0.5 s apart nearly equal. Returns the coverage; TimeoutError otherwise."""
     deadline = time.monotonic() + timeout_s
     last = None
     while time.monotonic() < deadline:
         cov, img = page_coverage(page, timeout_s=timeout_s)
-        if cov >= min_coverage and last is not None and np.abs(img.astype(np.int16) - last).mean() < 1.0:
+        if (
+            cov >= min_coverage
+            and last is not None
+            and np.abs(img.astype(np.int16) - last).mean() < 1.0
+        ):
             return cov
         last = img.astype(np.int16) if cov >= min_coverage else None
         time.sleep(0.5)

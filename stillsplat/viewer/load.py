@@ -84,7 +84,9 @@ class ViewerScene:
     up: np.ndarray  # [3] unit world up direction
     display_scale: float  # display units = file units * display_scale
     cameras: Cameras | None = None  # display units
-    thumbnails: dict[str, list[np.ndarray | None]] = field(default_factory=dict)  # kind -> per camera
+    thumbnails: dict[str, list[np.ndarray | None]] = field(
+        default_factory=dict
+    )  # kind -> per camera
     points: np.ndarray | None = None  # [P, 3] float32 SfM points, display units
     point_colors: np.ndarray | None = None  # [P, 3] uint8
     num_points_in_file: int = 0
@@ -204,7 +206,9 @@ def _inside(root: Path, path: Path) -> Path:
     resolved = path.resolve()
     base = root.resolve()
     if resolved != base and base not in resolved.parents:
-        raise ViewerInputError(f"{path} points outside {root}; the viewer reads only inside the folder it is given")
+        raise ViewerInputError(
+            f"{path} points outside {root}; the viewer reads only inside the folder it is given"
+        )
     return resolved
 
 
@@ -222,9 +226,15 @@ def _read_image(path: Path, size: tuple[int, int], grayscale: bool) -> np.ndarra
     import cv2
 
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR) if data.size else None
+    img = (
+        cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+        if data.size
+        else None
+    )
     if img is None:
-        raise ViewerInputError(f"{path} is not a readable image; delete it or rerun the stage that writes it")
+        raise ViewerInputError(
+            f"{path} is not a readable image; delete it or rerun the stage that writes it"
+        )
     interp = cv2.INTER_AREA if img.shape[1] > size[0] else cv2.INTER_LINEAR
     img = cv2.resize(img, size, interpolation=interp)
     if grayscale:
@@ -271,7 +281,9 @@ def _load_gaussians(path: Path) -> tuple[Params, bool]:
     try:
         params = load_ply(path)
     except (OSError, ValueError, KeyError) as e:
-        raise ViewerInputError(f"{e}; pass an INRIA-layout 3DGS PLY (x y z f_dc_* opacity scale_* rot_*)") from e
+        raise ViewerInputError(
+            f"{e}; pass an INRIA-layout 3DGS PLY (x y z f_dc_* opacity scale_* rot_*)"
+        ) from e
     return params, _ply_has_staticness(path)
 
 
@@ -297,7 +309,12 @@ def _load_thumbnails(
         if len(files) < n:
             notes.append(f"{folder_name}/ has {len(files)} of {n} frames")
         thumbs: list[np.ndarray | None] = [None] * n
-        for i, f in tqdm(sorted(files.items()), desc=f"reading {folder_name}", disable=not config.verbose, leave=False):
+        for i, f in tqdm(
+            sorted(files.items()),
+            desc=f"reading {folder_name}",
+            disable=not config.verbose,
+            leave=False,
+        ):
             thumbs[i] = _read_image(f, size, grayscale=kind in MASK_KINDS)
         out[kind] = thumbs
     return out
@@ -322,7 +339,9 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
     elif path.exists():
         raise ViewerInputError(f"{path} is neither an output folder nor a .ply file")
     else:
-        raise ViewerInputError(f"{path} does not exist: pass an output folder of apps/reconstruct.py or a .ply file")
+        raise ViewerInputError(
+            f"{path} does not exist: pass an output folder of apps/reconstruct.py or a .ply file"
+        )
 
     params, has_staticness = _load_gaussians(ply_path)
     if len(params["means"]) == 0:
@@ -340,7 +359,9 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
             try:
                 cameras = Cameras.load(_inside(root, cam_path))
             except (FileNotFoundError, ValueError) as e:
-                raise ViewerInputError(f"{e}; delete {cam_path} and rerun the reconstruction") from e
+                raise ViewerInputError(
+                    f"{e}; delete {cam_path} and rerun the reconstruction"
+                ) from e
             if len(cameras) == 0:
                 notes.append(f"{cam_path} lists no cameras")
                 cameras = None
@@ -359,7 +380,9 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
             except ValueError as e:
                 raise ViewerInputError(str(e)) from e
             if not isinstance(metrics, dict):
-                raise ViewerInputError(f"{met_path} must hold a JSON object, got {type(metrics).__name__}")
+                raise ViewerInputError(
+                    f"{met_path} must hold a JSON object, got {type(metrics).__name__}"
+                )
             if isinstance(metrics.get("scene"), str) and Path(metrics["scene"]).name:
                 name = Path(metrics["scene"]).name  # the pipeline records the scene's path
 
@@ -367,9 +390,15 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
     _, radius = scene_extent(means[_finite_rows(means)])
     scale = display_scale_for(radius)
     if scale != 1.0:
-        notes.append(f"shown at {scale:g}x the file's units (keeps viser's float16 covariances precise)")
+        notes.append(
+            f"shown at {scale:g}x the file's units (keeps viser's float16 covariances precise)"
+        )
     splats = splats_from_params(
-        params, max_splats=config.max_splats, seed=config.seed, display_scale=scale, has_staticness=has_staticness
+        params,
+        max_splats=config.max_splats,
+        seed=config.seed,
+        display_scale=scale,
+        has_staticness=has_staticness,
     )
     center, radius = scene_extent(splats.centers.astype(np.float64))
 
@@ -389,7 +418,11 @@ def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerSc
 
     if points is not None:
         if len(points) > config.max_points:
-            sel = np.sort(np.random.default_rng(config.seed).choice(len(points), config.max_points, replace=False))
+            sel = np.sort(
+                np.random.default_rng(config.seed).choice(
+                    len(points), config.max_points, replace=False
+                )
+            )
             points, point_colors = points[sel], point_colors[sel]
         points = (points * scale).astype(np.float32)
 
@@ -422,7 +455,9 @@ def vertical_fov(cameras: Cameras, i: int) -> float:
     return float(2.0 * math.atan(cameras.height / (2.0 * cameras.K[i, 1, 1])))
 
 
-def look_distance(splats: Splats, R_world_cam: np.ndarray, center: np.ndarray, fallback: float) -> float:
+def look_distance(
+    splats: Splats, R_world_cam: np.ndarray, center: np.ndarray, fallback: float
+) -> float:
     """Median depth of the Gaussians in front of a camera at ``center``, else ``fallback``."""
     if len(splats) == 0:
         return fallback

@@ -34,12 +34,18 @@ def _ellipsoid(rng: np.random.Generator, n: int, center, radii) -> np.ndarray:
     return np.asarray(center) + d * np.asarray(radii)
 
 
-def synthetic_scene(n_gaussians: int = 12_000, seed: int = 0) -> tuple[dict[str, torch.Tensor], np.ndarray]:
+def synthetic_scene(
+    n_gaussians: int = 12_000, seed: int = 0
+) -> tuple[dict[str, torch.Tensor], np.ndarray]:
     """Gaussian parameters of the synthetic scene and its dynamic flags [N] bool."""
     from skimage import data as skdata
 
     rng = np.random.default_rng(seed)
-    n_wall, n_floor, n_ball = int(0.5 * n_gaussians), int(0.25 * n_gaussians), int(0.125 * n_gaussians)
+    n_wall, n_floor, n_ball = (
+        int(0.5 * n_gaussians),
+        int(0.25 * n_gaussians),
+        int(0.125 * n_gaussians),
+    )
     n_fig = n_gaussians - n_wall - n_floor - n_ball
     photo = skdata.astronaut()  # [512, 512, 3] uint8, ships with scikit-image
 
@@ -61,7 +67,9 @@ def synthetic_scene(n_gaussians: int = 12_000, seed: int = 0) -> tuple[dict[str,
     size = math.sqrt(12_000 / n_gaussians)
     scales = size * np.concatenate(
         [
-            np.tile([0.06, 0.06, 0.01], (n_wall, 1)),  # wall Gaussians lie in the wall plane (normal z)
+            np.tile(
+                [0.06, 0.06, 0.01], (n_wall, 1)
+            ),  # wall Gaussians lie in the wall plane (normal z)
             np.tile([0.07, 0.01, 0.07], (n_floor, 1)),  # floor: normal y
             np.full((n_ball + n_fig, 3), 0.05),
         ]
@@ -90,10 +98,19 @@ def look_at_cameras(n: int, width: int, height: int) -> Cameras:
         T_world_cam = np.eye(4)
         T_world_cam[:3, :3], T_world_cam[:3, 3] = R_world_cam, center
         T.append(np.linalg.inv(T_world_cam))
-    return Cameras(np.repeat(K[None], n, 0), np.stack(T), width, height, [f"{i:05d}.jpg" for i in range(n)])
+    return Cameras(
+        np.repeat(K[None], n, 0), np.stack(T), width, height, [f"{i:05d}.jpg" for i in range(n)]
+    )
 
 
-def _draw(cameras: Cameras, i: int, means: np.ndarray, rgb: np.ndarray, radius: np.ndarray, tag: np.ndarray):
+def _draw(
+    cameras: Cameras,
+    i: int,
+    means: np.ndarray,
+    rgb: np.ndarray,
+    radius: np.ndarray,
+    tag: np.ndarray,
+):
     """Painter's-algorithm point splats: image [H, W, 3] uint8 and tag image [H, W] bool."""
     import cv2
 
@@ -104,7 +121,11 @@ def _draw(cameras: Cameras, i: int, means: np.ndarray, rgb: np.ndarray, radius: 
     img = np.full((cameras.height, cameras.width, 3), 255, np.uint8)
     tags = np.zeros((cameras.height, cameras.width), np.uint8)
     order = [j for j in np.argsort(-z) if z[j] > 0.1]  # far to near
-    r = np.maximum(1, np.round(cameras.K[i, 0, 0] * radius / np.maximum(z, 1e-6))).astype(int).tolist()
+    r = (
+        np.maximum(1, np.round(cameras.K[i, 0, 0] * radius / np.maximum(z, 1e-6)))
+        .astype(int)
+        .tolist()
+    )
     centers = np.round(uv).astype(int).tolist()
     colors = (rgb * 255).astype(np.uint8).tolist()
     for j in order:
@@ -138,10 +159,15 @@ def write_synthetic_out(
     rgb = np.clip(params["sh0"][:, 0].numpy() * 0.28209479177387814 + 0.5, 0, 1)
     radius = np.exp(params["scales"].numpy()).max(axis=1) * 1.2
     static = ~dynamic
-    lines = ["# 3D point list with one line of data per point:", "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    lines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+    ]
     for k, j in enumerate(np.flatnonzero(static)[::10]):
         r, g, b = (rgb[j] * 255).astype(int)
-        lines.append(f"{k + 1} {means[j, 0]:.6f} {means[j, 1]:.6f} {means[j, 2]:.6f} {r} {g} {b} 0.5 1 {k} 2 {k}")
+        lines.append(
+            f"{k + 1} {means[j, 0]:.6f} {means[j, 1]:.6f} {means[j, 2]:.6f} {r} {g} {b} 0.5 1 {k} 2 {k}"
+        )
     atomic_write_text(out / "colmap" / "sparse" / "0" / "points3D.txt", "\n".join(lines) + "\n")
 
     mask_fraction = []
@@ -155,7 +181,9 @@ def write_synthetic_out(
         atomic_write_image(out / "frames" / f"{i:05d}.jpg", frame)
         atomic_write_image(out / "renders" / f"{i:05d}.png", render)
         atomic_write_image(out / "masks" / f"{i:05d}.png", mask)
-        atomic_write_image(out / "masks_coarse" / f"{i:05d}.png", (coarse * 255).round().astype(np.uint8))
+        atomic_write_image(
+            out / "masks_coarse" / f"{i:05d}.png", (coarse * 255).round().astype(np.uint8)
+        )
         mask_fraction.append(float(mask.mean()))
     atomic_save_npz(out / "depth.npz", depth=depth, confidence=np.zeros_like(depth))
     atomic_write_text(out / "config.yaml", f"# synthetic viewer scene, seed {seed}\n")

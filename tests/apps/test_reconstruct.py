@@ -1,0 +1,71 @@
+"""The reconstruct command line: --demo, errors for bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+APP = REPO / "apps" / "reconstruct.py"
+
+
+def run(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, str(APP), *map(str, args)], capture_output=True, text=True, cwd=cwd
+    )
+
+
+def test_demo_small(tmp_path):
+    out = tmp_path / "demo"
+    res = run(
+        "--demo",
+        "--out",
+        out,
+        "--quiet",
+        "--set",
+        "demo.num_frames=6",
+        "--set",
+        "scene.width=128",
+        "--set",
+        "splat.width=128",
+        "--set",
+        "splat.train.iterations=30",
+        "--set",
+        "tracks.grid=[32,18]",
+        "--set",
+        "splat.init.max_points=3000",
+    )
+    assert res.returncode == 0, res.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0 < metrics["static_psnr_vs_truth"] < 99 and 0 < metrics["static_ssim_vs_truth"] <= 1
+    assert "mask_metrics" in metrics
+    assert len(list((out / "renders").glob("*.png"))) == 6
+    assert (out / "config.yaml").is_file()
+
+
+def test_missing_scene_is_a_clear_error(tmp_path):
+    res = run(tmp_path / "nothing-here", "--out", tmp_path / "o")
+    assert res.returncode != 0 and "nothing-here" in res.stderr and "does not exist" in res.stderr
+
+
+def test_corrupt_frame_names_the_file(tmp_path):
+    scene = tmp_path / "frames"
+    scene.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(scene / f"{i:05d}.png"), np.full((40, 60, 3), 60 * i, np.uint8))
+    (scene / "00003.png").write_bytes(b"not an image")
+    res = run(scene, "--out", tmp_path / "o")
+    assert res.returncode != 0 and "00003.png" in res.stderr
+
+
+def test_bad_override_is_a_clear_error(tmp_path):
+    res = run("--demo", "--out", tmp_path / "o", "--set", "splat.train.iterationz=3")
+    assert res.returncode == 2 and "iterationz" in res.stderr
+
+
+def test_help_explains():
+    res = run("--help")
+    assert res.returncode == 0 and "--masks" in res.stdout and "--demo" in res.stdout

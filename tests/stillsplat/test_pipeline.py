@@ -1,0 +1,156 @@
+"""End-to-end runs of the pipeline on tiny synthetic scenes (a few seconds each)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from recon.synthetic import SyntheticConfig, make_clip, write_clip
+from recon.types import Cameras
+from splatting.gaussians import load_ply
+from stillsplat.config import load_config
+from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
+
+REPO = Path(__file__).resolve().parents[2]
+
+TINY = [
+    "scene.width=128",
+    "tracks.grid=[32,18]",
+    "splat.width=128",
+    "splat.init.max_points=3000",
+    "splat.init.stride=3",
+    "splat.train.iterations=40",
+    "splat.train.sh_degree=1",
+    "splat.train.densify.start=10",
+    "splat.train.densify.every=10",
+    "segmentation.progress=false",
+]
+
+
+def tiny_cfg(*extra: str) -> PipelineConfig:
+    return load_config(PipelineConfig, REPO / "configs" / "fast.yaml", [*TINY, *extra])
+
+
+def tiny_clip(tmp_path: Path, seed: int = 0, **kw) -> Path:
+    cfg = SyntheticConfig(width=128, height=72, num_frames=kw.pop("num_frames", 6), **kw)
+    return write_clip(make_clip(seed, cfg), tmp_path / f"scene{seed}")
+
+
+def check_outputs(out: Path, n: int) -> None:
+    from plyfile import PlyData
+
+    names = [p.name for p in PlyData.read(str(out / "gaussians.ply"))["vertex"].properties]
+    for field in ["x", "y", "z", "f_dc_0", "opacity", "scale_0", "rot_0", "staticness"]:
+        assert field in names
+    cams = Cameras.load(out / "cameras.json")
+    assert len(cams) == n and np.isfinite(cams.T_cam_world).all()
+    for f in ("cameras.txt", "images.txt", "points3D.txt"):
+        assert (out / "colmap" / "sparse" / "0" / f).is_file()
+    images_txt = (out / "colmap" / "sparse" / "0" / "images.txt").read_text()
+    assert sum(1 for line in images_txt.splitlines() if line and not line.startswith("#")) >= n
+    for folder in ("masks", "masks_coarse", "renders", "frames"):
+        assert len(list((out / folder).iterdir())) == n, folder
+    mask = cv2.imread(str(out / "masks" / "00000.png"), cv2.IMREAD_GRAYSCALE)
+    assert mask is not None and set(np.unique(mask)) <= {0, 255}
+    depth = np.load(out / "depth.npz")
+    assert depth["depth"].shape[0] == n
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["gaussians"] == len(load_ply(out / "gaussians.ply")["means"])
+    assert set(metrics["stages"]) >= {"tracks", "cameras", "depth", "masks", "splat", "renders"}
+
+
+def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
+    scene = tiny_clip(tmp_path, num_objects=1, camera_motion="sideways")
+    metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
+    check_outputs(tmp_path / "out", 6)
+    assert "mask_metrics" in metrics and 0 <= metrics["mask_metrics"]["refined"]["iou"] <= 100
+    assert np.isfinite(metrics["psnr_static_vs_input"])
+
+
+def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsys):
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"), quiet=True)
+    before = (tmp_path / "out" / "gaussians.ply").read_bytes()
+    run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"))
+    log = capsys.readouterr().out
+    assert "[cameras] reusing" in log and "[splat] reusing" in log
+    assert (tmp_path / "out" / "gaussians.ply").read_bytes() == before
+    run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt", "splat.train.iterations=20"))
+    log = capsys.readouterr().out
+    assert "[depth] reusing" in log and "[splat] running" in log
+
+
+def test_masks_none_and_gt_need_gt(tmp_path):
+    scene = tiny_clip(tmp_path, seed=2, num_objects=1)
+    (scene / "masks").rename(scene / "elsewhere")
+    with pytest.raises(PipelineError, match="ground-truth masks"):
+        run_pipeline(scene, tmp_path / "gt", tiny_cfg("masks=gt"), quiet=True)
+    run_pipeline(scene, tmp_path / "none", tiny_cfg("masks=none"), quiet=True)
+    masks = np.load(tmp_path / "none" / "masks.npz")["final"]
+    assert not masks.any()
+
+
+def test_static_camera_clip(tmp_path):
+    scene = tiny_clip(tmp_path, seed=3, camera_motion="static", num_objects=1)
+    run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
+    check_outputs(tmp_path / "out", 6)
+    cams = Cameras.load(tmp_path / "out" / "cameras.json")
+    centres = np.stack([np.linalg.inv(T)[:3, 3] for T in cams.T_cam_world])
+    assert cams.info["path"] == "rotation_only" and np.ptp(centres, axis=0).max() < 1e-6
+
+
+def test_frame_filling_object(tmp_path):
+    scene = tiny_clip(tmp_path, seed=4, num_objects=1, object_size_range=(0.85, 0.9))
+    assert cv2.imread(str(next((scene / "masks").iterdir())), 0).mean() > 60  # the object is big
+    run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
+    check_outputs(tmp_path / "out", 6)
+
+
+def test_interrupted_run_resumes(tmp_path):
+    scene = tiny_clip(tmp_path, seed=5, num_objects=1)
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        str(REPO / "apps" / "reconstruct.py"),
+        str(scene),
+        "--out",
+        str(out),
+        "--quiet",
+        "--config",
+        str(REPO / "configs" / "fast.yaml"),
+    ]
+    sets = [*TINY, "masks=gt", "splat.train.iterations=150", "splat.train.checkpoint_every=10"]
+    for s in sets:
+        cmd += ["--set", s]
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(cmd, env=env)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if list((out / "cache").glob("train-*.pt")) if (out / "cache").is_dir() else []:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "gaussians.ply").exists()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    resumed = load_ply(out / "gaussians.ply")
+    # the same training from scratch on the same inputs gives the same model
+    stages = json.loads((out / "stages.json").read_text())
+    for k in ("splat", "renders"):
+        stages.pop(k)
+    (out / "stages.json").write_text(json.dumps(stages))
+    (out / "gaussians.ply").unlink()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    fresh = load_ply(out / "gaussians.ply")
+    for k in fresh:
+        assert np.allclose(fresh[k].numpy(), resumed[k].numpy(), atol=1e-5), k
