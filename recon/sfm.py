@@ -22,8 +22,9 @@ Acceptance checks (``CameraConfig``): enough frames registered, enough points, m
 error, a plausible focal length and radial distortion, and **static consistency**
 (``recon.pose_checks``): the poses must explain the motion of the static background (static pixels
 when masks are known, else the image border), which catches a reconstruction of a followed moving
-object that registers every frame. A camera that does not move at all goes straight to
-``rotation_only``.
+object that registers every frame. A camera that does not move at all, or that only rotates (a
+rotation fitted to the static or border matches explains nearly all of them, sub-pixel), goes
+straight to ``rotation_only``.
 
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
@@ -91,6 +92,8 @@ class CameraConfig:
     min_static_frac: float = 0.6  # static consistency needed to accept a model
     static: StaticCheckConfig = field(default_factory=StaticCheckConfig)
     still_camera_px: float = 0.5  # median motion below which the camera counts as not moving
+    pan_min_inlier_frac: float = 0.9  # a rotation explaining this many matches ...
+    pan_max_residual_px: float = 0.5  # ... this well makes the clip a pure pan (rotation_only)
     rotation: RotationModelConfig = field(default_factory=RotationModelConfig)
     verbose: bool = False  # let COLMAP print its log
 
@@ -408,9 +411,24 @@ class ColmapBackend:
         motion = camera_motion_px(video.frames, masks, cfg.static.border_frac)
         info["camera_motion_px"] = motion
         colmap_paths = [p for p in cfg.paths if p != "rotation_only"]
+        rotation = None  # (model, info, cpu seconds) of the rotation-only model, once fitted
         if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
             info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
             colmap_paths = []
+        elif "rotation_only" in cfg.paths and colmap_paths and cfg.pan_min_inlier_frac <= 1:
+            # A pure pan: structure from motion has no baseline (its focal length is unobservable
+            # and a wrong one makes COLMAP invent parallax), the rotation-only model is exact.
+            t0 = time.process_time()
+            r_model, r_info = rotation_only_model(video, cfg, masks, progress)
+            rotation = (r_model, r_info, time.process_time() - t0)
+            frac, res = r_info.get("inlier_frac", 0.0), r_info.get("median_residual_px", np.inf)
+            info["pure_rotation_test"] = {"inlier_frac": frac, "median_residual_px": res}
+            if frac >= cfg.pan_min_inlier_frac and res <= cfg.pan_max_residual_px:
+                info["reason"] = (
+                    f"the camera only rotates: a rotation explains {frac:.0%} of the matches "
+                    f"(median residual {res:.2f} px)"
+                )
+                colmap_paths = []
         with _quiet_colmap(cfg.verbose):
             if colmap_paths:
                 self._features(video, cfg, masks, workdir)
@@ -428,13 +446,9 @@ class ColmapBackend:
                 elif (
                     path == "fixed_focal"
                     and not cfg.fixed_focal
-                    and info["focal_guess"]["source"] == "fundamental matrices"
                     and abs(start_focal / prior - 1) > 0.1
                 ):
-                    # an F-based estimate can be wrong: the prior gets a chance too. (Not after a
-                    # homography estimate: on a pure pan a wrong focal length makes COLMAP invent
-                    # parallax and succeed with wrong rotations.)
-                    runs = [(cfg.seed, start_focal), (cfg.seed, prior)]
+                    runs = [(cfg.seed, start_focal), (cfg.seed, prior)]  # estimate, then prior
                 else:
                     runs = [(cfg.seed, start_focal)]
                 for seed, focal in runs:
@@ -482,7 +496,11 @@ class ColmapBackend:
                 "add rotation_only to CameraConfig.paths to always get cameras"
             )
         t0 = time.process_time()
-        model, rinfo = rotation_only_model(video, cfg, masks, progress)
+        if rotation is None:
+            model, rinfo = rotation_only_model(video, cfg, masks, progress)
+        else:
+            model, rinfo, dt = rotation
+            t0 -= dt
         figures = {
             "registered": len(video),
             "frames": len(video),

@@ -142,9 +142,8 @@ def test_masks_reach_feature_extraction(tmp_path):
 
     frames, _, _, masks = pan_clip(n=4, subject_frac=0.5)
     v = Video(frames, [f"{i}.png" for i in range(4)])
-    cams, _ = estimate_cameras(
-        v, CameraConfig(num_threads=1, min_points=50), masks=masks, workdir=tmp_path
-    )
+    cfg = CameraConfig(num_threads=1, min_points=50, pan_min_inlier_frac=2.0)  # no pan shortcut
+    cams, _ = estimate_cameras(v, cfg, masks=masks, workdir=tmp_path)
     assert cams.info["masks_used"] is True
     m = cv2.imread(str(tmp_path / "masks" / "00000.png.png"), cv2.IMREAD_GRAYSCALE)
     assert m.shape == masks[0].shape
