@@ -465,6 +465,7 @@ class ColmapBackend:
                                 "start_focal_px": focal,
                                 "passed": False,
                                 "reasons": [str(e)],
+                                "cpu_s": time.process_time() - t0,
                             }
                         )
                         continue
