@@ -129,11 +129,12 @@ def fit_rotation_model(
     s = max(w, h)
     prior = focal_prior if focal_prior else 1.2 * s
     f0 = focal if focal else prior
-    Kp = _K(f0, w, h)
-    span = max(
-        np.degrees(Rotation.from_matrix(_nearest_rotation(np.linalg.inv(Kp) @ c @ Kp)).magnitude())
-        for c in chain
-    )
+    # How far the view turns: the image centre's displacement under the chained homographies,
+    # as an angle at the prior focal length (robust to the non-rotational noise of a chained H,
+    # which the rotation extracted from K^-1 H K would inflate).
+    centre = np.array([w / 2.0, h / 2.0, 1.0])
+    moved = [c @ centre for c in chain]
+    span = max(np.degrees(np.arctan(np.linalg.norm(m[:2] / m[2] - centre[:2]) / f0)) for m in moved)
     info["rotation_span_deg"] = float(span)
     estimate_f = focal is None and span >= cfg.min_rotation_deg and len(pairs) > 0
     if estimate_f:
