@@ -59,6 +59,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="COLMAP threads (default 1; CPU seconds are reported)",
     )
     p.add_argument("--workdir", default=None, help="keep COLMAP databases and models here")
+    p.add_argument(
+        "--save-cameras",
+        default=None,
+        help="write DIR/<sequence>/cameras.json (reusable as the masks benchmark's --geometry folder)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -86,6 +91,10 @@ def run_sequence(root: str, name: str, args: argparse.Namespace) -> dict[str, An
         video, CameraConfig(num_threads=args.threads), masks=masks, workdir=workdir
     )
     cpu = time.process_time() - t0
+    if args.save_cameras:
+        folder = Path(args.save_cameras) / name
+        folder.mkdir(parents=True, exist_ok=True)
+        cams.save(folder / "cameras.json")
     info = cams.info
     poses_finite = bool(np.isfinite(cams.T_cam_world).all() and np.isfinite(cams.K).all())
     return {

@@ -178,6 +178,7 @@ def run_benchmark(
     backend: str = "local",
     ray_address: str | None = None,
     quiet: bool = True,
+    jobs: int = 1,
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -203,23 +204,47 @@ def run_benchmark(
         }
         for name, ref in refs.items():
             per_seq[name] = ray.get(ref)
-            print(f"{name}: pred vs GT {per_seq[name]['pred_vs_gt']}", flush=True)
+            _print_sequence(name, per_seq[name])
+    elif jobs > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # one torch thread per sequence process: the sequences are the parallel work
+        os.environ["STILLSPLAT_THREADS"] = "1"
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = {
+                s.name: pool.submit(run_sequence, s, out / "runs" / s.name, preset, overrides, quiet)
+                for s in specs
+            }
+            for name, fut in futures.items():
+                per_seq[name] = fut.result()
+                _print_sequence(name, per_seq[name])
     else:
         for s in specs:
             per_seq[s.name] = run_sequence(s, out / "runs" / s.name, preset, overrides, quiet)
-            print(
-                f"{s.name}: pred vs GT {per_seq[s.name]['pred_vs_gt']}, none vs GT {per_seq[s.name]['none_vs_gt']}",
-                flush=True,
-            )
+            _print_sequence(s.name, per_seq[s.name])
     results = {
         "mean": mean_results(per_seq),
         "sequences": per_seq,
-        "timing": {"wall_s": round(time.perf_counter() - t0, 1), "backend": backend},
+        "timing": {
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "backend": backend,
+            "jobs": jobs if backend == "local" else None,
+            "sequence_cpu_s": round(sum(_cpu(r) for r in per_seq.values()), 1),
+        },
         "preset": preset,
         "overrides": overrides,
     }
     atomic_write_json(out / "results.json", results)
     return results
+
+
+def _print_sequence(name: str, r: dict) -> None:
+    print(f"{name}: pred vs GT {r['pred_vs_gt']}, none vs GT {r['none_vs_gt']}", flush=True)
+
+
+def _cpu(r: dict) -> float:
+    return float(sum(t.get("cpu_s", 0.0) for t in r.get("timing", {}).values()))
 
 
 def _preset_summary(preset: str, overrides: list[str]) -> dict:
@@ -348,6 +373,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="config override (repeatable)",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="local backend: sequences run in this many processes at once (default 1)",
+    )
     p.add_argument("--verbose", action="store_true", help="show the pipeline's progress")
 
 
@@ -389,6 +420,7 @@ def run(args: argparse.Namespace) -> None:
         args.backend,
         args.ray_address,
         quiet=not args.verbose,
+        jobs=args.jobs,
     )
     write_reports(
         results, args.out, "das3r" if (args.split == "das3r" and not args.sequences) else "all"
