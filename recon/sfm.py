@@ -241,15 +241,22 @@ def camera_motion_px(
     frames: np.ndarray, masks: np.ndarray | None = None, border_frac: float = 0.2
 ) -> float:
     """Median image motion (pixels) of the static pixels (masks known) or of the image border,
-    between the first frame and the middle and last frames."""
+    between the first frame and the next, a quarter-way, middle and last frames (the largest).
+
+    A pair whose flow finds no reliable match has moved too far to be matched directly; when no
+    pair matches at all the motion counts as the image diagonal, never as a still camera."""
     n, h, w = frames.shape[:3]
+    keep = border_band(h, w, border_frac) if masks is None else ~masks[0]
     motion = []
-    for b in sorted({n // 2, n - 1} - {0}):
-        keep = border_band(h, w, border_frac) if masks is None else ~masks[0]
+    for b in sorted({1, n // 4, n // 2, n - 1} - {0}):
+        if b >= n:
+            continue
         xa, xb = flow_matches(frames[0], frames[b], keep=keep)
         if len(xa):
             motion.append(float(np.median(np.linalg.norm(xb - xa, axis=1))))
-    return max(motion) if motion else 0.0
+    if not motion:
+        return 0.0 if n < 2 else float(np.hypot(h, w))
+    return max(motion)
 
 
 def check_model(

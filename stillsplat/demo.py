@@ -30,6 +30,9 @@ def run_demo(
         num_frames=d.num_frames,
         camera_motion=d.camera_motion,
         num_objects=d.num_objects,
+        focal_range=tuple(d.focal_range),
+        object_size_range=tuple(d.object_size_range),
+        camera_speed_range=tuple(d.camera_speed_range),
     )
     clip = make_clip(cfg.seed, scfg)
     scene_dir = out / "input"

@@ -17,6 +17,7 @@ Every stage is resumable (``stillsplat.stages``); training also checkpoints insi
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +69,10 @@ class DemoConfig:
     camera_motion: str = "orbit"  # a translating camera, so that depth is observable
     num_objects: int = 2
     height: int = 0  # 0 = 240/427 of the working width
+    # a typical handheld clip: a phone-like focal length, people-sized objects, a steady camera
+    focal_range: tuple[float, float] = (0.9, 1.3)  # focal length / image width
+    object_size_range: tuple[float, float] = (0.15, 0.4)  # apparent object height / image height
+    camera_speed_range: tuple[float, float] = (2.0, 5.0)  # background motion, pixels per frame
 
 
 @dataclass
@@ -179,8 +184,16 @@ class Pipeline:
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
+        # the content, not only the names: a scene folder rewritten in place must not reuse stages
+        content = hashlib.sha1(np.ascontiguousarray(video.frames).data)
+        if video.gt_masks is not None:
+            content.update(np.packbits(video.gt_masks).data)
         fp = fingerprint(
-            "frames", str(self.scene_path.resolve()), stage_config(self.cfg.scene), video.names
+            "frames",
+            str(self.scene_path.resolve()),
+            stage_config(self.cfg.scene),
+            video.names,
+            content.hexdigest(),
         )
         self.fp["frames"] = fp
         self._scene = scene
