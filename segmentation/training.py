@@ -8,6 +8,7 @@ count: batches are drawn from a seeded generator and the model is initialised fr
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -41,6 +42,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     eval_every: int = 500
+    keep_best: bool = True  # return the weights of the evaluation with the lowest validation loss
     threshold: float = 0.7  # α used for the validation figures
     workers: int = 2  # processes generating clips
     threads: int = 1  # torch threads per process
@@ -267,6 +269,7 @@ def _train(
     history: dict[str, Any] = {"train_loss": [], "val": [], "parameters": count_parameters(model)}
     t0 = time.process_time()
     running = []
+    best_loss, best_step, best_state = float("inf"), 0, None
     bar = tqdm(range(cfg.steps), desc="train", disable=not progress)
     for step in bar:
         model.train()
@@ -290,9 +293,16 @@ def _train(
             ev["step"] = step + 1
             ev["cpu_s"] = time.process_time() - t0
             history["val"].append(ev)
+            if cfg.keep_best and ev["loss"] < best_loss:
+                best_loss, best_step = ev["loss"], step + 1
+                best_state = copy.deepcopy(model.state_dict())
             if progress:
                 tqdm.write(f"step {step + 1}: val loss {ev['loss']:.4f} iou {ev['iou']:.3f} ap {ev['ap']:.3f}")
     history["train_cpu_s"] = time.process_time() - t0
+    if best_state is not None:
+        # the weights of the evaluation with the lowest validation loss (early stopping)
+        model.load_state_dict(best_state)
+        history["best_step"] = best_step
     model.eval()
     return model, history
 
