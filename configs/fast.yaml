@@ -11,9 +11,9 @@ splat:
     stride: 3
     max_points: 12000
   train:
-    iterations: 1000
+    iterations: 800
     sh_degree: 1
-    sh_increase_every: 400
+    sh_increase_every: 300
     lr_means: 4.0e-4
     lr_means_final: 4.0e-6
     lr_sh0: 5.0e-3
@@ -25,4 +25,4 @@ splat:
       stop_fraction: 0.6
       grad_threshold: 0.0004
       prune_opacity: 0.01
-      max_gaussians: 25000
+      max_gaussians: 15000
