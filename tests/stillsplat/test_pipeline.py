@@ -107,8 +107,10 @@ def test_static_camera_clip(tmp_path):
 
 
 def test_frame_filling_object(tmp_path):
-    scene = tiny_clip(tmp_path, seed=4, num_objects=1, object_size_range=(0.85, 0.9))
-    assert cv2.imread(str(next((scene / "masks").iterdir())), 0).mean() > 60  # the object is big
+    # a box close to the camera: more than half of every frame is the moving object
+    scene = tiny_clip(tmp_path, seed=10, num_objects=1, object_size_range=(0.9, 0.9), object_kinds=("box",))
+    shares = [cv2.imread(str(p), 0).mean() / 255 for p in sorted((scene / "masks").iterdir())]
+    assert min(shares) > 0.5, shares
     run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
     check_outputs(tmp_path / "out", 6)
 
