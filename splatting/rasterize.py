@@ -39,6 +39,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from splatting.gaussians import quat_to_rotmat
+
 __all__ = ["RasterSettings", "RenderOutput", "count_pairs", "project_gaussians", "rasterize"]
 
 
@@ -72,25 +74,6 @@ class RenderOutput:
 
 # ---------------------------------------------------------------------------------------------
 # projection
-
-
-def _quat_to_rotmat(q: Tensor) -> Tensor:
-    q = torch.nn.functional.normalize(q, dim=-1)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def project_gaussians(
@@ -128,7 +111,7 @@ def project_gaussians(
     J = torch.stack([fx / zs, zero, -fx * tx / zs, zero, fy / zs, -fy * ty / zs], dim=-1).reshape(
         -1, 2, 3
     )
-    M = _quat_to_rotmat(quats) * scales[:, None, :]  # R_g diag(s)
+    M = quat_to_rotmat(quats) * scales[:, None, :]  # R_g diag(s)
     JW = J @ R  # [N, 2, 3]
     JWM = JW @ M
     cov = JWM @ JWM.transpose(1, 2)  # [N, 2, 2]
