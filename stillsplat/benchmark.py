@@ -210,8 +210,9 @@ def run_benchmark(
         from concurrent.futures import ProcessPoolExecutor
 
         # one torch thread per sequence process: the sequences are the parallel work
-        os.environ["STILLSPLAT_THREADS"] = "1"
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            jobs, mp_context=mp.get_context("spawn"), initializer=_one_thread
+        ) as pool:
             futures = {
                 s.name: pool.submit(run_sequence, s, out / "runs" / s.name, preset, overrides, quiet)
                 for s in specs
@@ -237,6 +238,11 @@ def run_benchmark(
     }
     atomic_write_json(out / "results.json", results)
     return results
+
+
+def _one_thread() -> None:
+    """Worker initializer of the local process pool (read by run_sequence)."""
+    os.environ["STILLSPLAT_THREADS"] = "1"
 
 
 def _print_sequence(name: str, r: dict) -> None:
