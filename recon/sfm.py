@@ -80,7 +80,7 @@ class CameraConfig:
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
     seed: int = 0
-    num_threads: int = -1  # COLMAP threads (-1 = all cores)
+    num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
     pinhole: bool = True  # re-adjust the accepted model with zero distortion (K-only cameras)
     # acceptance checks
     min_registered_frac: float = 0.9

@@ -34,6 +34,30 @@ def backproject(depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, us: n
     return pc @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
+def off_mask(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
+    """[P] bool: the points that project onto no dynamic pixel of any view (``dynamic`` [V, H, W]).
+
+    Sparse structure-from-motion points can sit on moving objects (a feature that moves slowly, or
+    with the camera, triangulates within the error bounds). Such a point becomes a Gaussian that
+    no loss can remove when the object covers it in every view, so a point seen through a dynamic
+    pixel in any view is dropped; a static point dropped this way (occluded by a moving object in
+    some view) costs nothing, as the depth initialisation covers its surface."""
+    V, H, W = dynamic.shape
+    keep = np.ones(len(xyz), bool)
+    for v in range(V):
+        pc = xyz @ T_cam_world[v][:3, :3].T + T_cam_world[v][:3, 3]
+        z = pc[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.floor(pc[:, 0] / zs * K[v][0, 0] + K[v][0, 2]).astype(np.int64)
+        w = np.floor(pc[:, 1] / zs * K[v][1, 1] + K[v][1, 2]).astype(np.int64)
+        inside = front & (u >= 0) & (u < W) & (w >= 0) & (w < H)
+        hit = np.zeros(len(xyz), bool)
+        hit[inside] = dynamic[v, w[inside], u[inside]]
+        keep &= ~hit
+    return keep
+
+
 def init_from_depth(
     frames: np.ndarray,  # [V, H, W, 3] uint8
     depth: np.ndarray,  # [V, H, W] float, 0 = unknown

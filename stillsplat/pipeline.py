@@ -35,7 +35,7 @@ from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
 from segmentation.masks import SegmentationConfig, segment_video
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
-from splatting.init import InitConfig, init_from_depth
+from splatting.init import InitConfig, init_from_depth, off_mask
 from splatting.losses import psnr, ssim
 from splatting.train import TrainConfig, TrainViews, render_views, train
 from stillsplat.config import save_config, to_dict
@@ -379,7 +379,12 @@ class Pipeline:
             static = (~dyn).astype(np.float32)
             dep = _resize_stack(depth.depth, W, H, cv2.INTER_NEAREST)
             conf = _resize_stack(depth.confidence, W, H, cv2.INTER_NEAREST)
-            extra = (points.xyz, points.rgb) if sc.use_sparse_points and len(points.xyz) else None
+            extra = None
+            sparse_kept = 0
+            if sc.use_sparse_points and len(points.xyz):
+                keep = off_mask(points.xyz, cams.K, cams.T_cam_world, dyn)
+                extra = (points.xyz[keep], points.rgb[keep])
+                sparse_kept = int(keep.sum())
             params = init_from_depth(
                 frames,
                 dep,
@@ -416,6 +421,7 @@ class Pipeline:
             return {
                 "gaussians": int(res.params["means"].shape[0]),
                 "init_gaussians": int(params["means"].shape[0]),
+                "sparse_points": [sparse_kept, len(points.xyz)],  # used, of all (the rest were on dynamic pixels)
                 "train_size": [W, H],
                 "train_views": len(ids),
                 "curve": res.curve,

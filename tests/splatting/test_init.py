@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from splatting.gaussians import activate
-from splatting.init import InitConfig, backproject, init_from_depth
+from splatting.init import InitConfig, backproject, init_from_depth, off_mask
 
 
 def scene(V=3, H=20, W=30):
@@ -46,3 +46,17 @@ def test_no_depth_is_an_error():
     frames, depth, K, T = scene()
     with pytest.raises(ValueError, match="no pixel"):
         init_from_depth(frames, np.zeros_like(depth), np.ones_like(depth), K, T)
+
+
+def test_off_mask_drops_points_seen_through_a_dynamic_pixel_in_any_view():
+    frames, depth, K, T = scene()
+    dynamic = np.zeros(depth.shape, bool)
+    dynamic[2, 5:10, 20:26] = True  # a moving thing in the last view only
+    # pixel (u, v) of view v at depth 4 -> the world point that view sees there
+    on_object = backproject(depth[2], K[2], T[2], np.array([22]), np.array([7]))
+    elsewhere = backproject(depth[0], K[0], T[0], np.array([3]), np.array([15]))
+    behind = np.array([[0.0, 0.0, -5.0]])  # behind every camera: never seen, kept
+    outside = np.array([[40.0, 0.0, 4.0]])  # outside every image: kept
+    keep = off_mask(np.concatenate([on_object, elsewhere, behind, outside]), K, T, dynamic)
+    assert keep.tolist() == [False, True, True, True]
+    assert off_mask(on_object, K, T, np.zeros_like(dynamic)).all()
