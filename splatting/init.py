@@ -34,6 +34,21 @@ def backproject(depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, us: n
     return pc @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
+def project(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int):
+    """World points [P, 3] into one view: (camera points [P, 3], normalised x, y [P], pixel
+    indices u, v [P], inside [P] bool = in front of the camera and inside the image). Values of
+    points that are not ``inside`` are meaningless."""
+    pc = xyz @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = pc[:, 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
+    u = np.floor(xn * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.floor(yn * K[1, 1] + K[1, 2]).astype(np.int64)
+    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return pc, xn, yn, u, v, inside
+
+
 def off_mask(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
     """[P] bool: the points that project onto no dynamic pixel of any view (``dynamic`` [V, H, W]).
 
@@ -45,13 +60,7 @@ def off_mask(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: n
     V, H, W = dynamic.shape
     keep = np.ones(len(xyz), bool)
     for v in range(V):
-        pc = xyz @ T_cam_world[v][:3, :3].T + T_cam_world[v][:3, 3]
-        z = pc[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u = np.floor(pc[:, 0] / zs * K[v][0, 0] + K[v][0, 2]).astype(np.int64)
-        w = np.floor(pc[:, 1] / zs * K[v][1, 1] + K[v][1, 2]).astype(np.int64)
-        inside = front & (u >= 0) & (u < W) & (w >= 0) & (w < H)
+        _, _, _, u, w, inside = project(xyz, K[v], T_cam_world[v], W, H)
         hit = np.zeros(len(xyz), bool)
         hit[inside] = dynamic[v, w[inside], u[inside]]
         keep &= ~hit
@@ -94,15 +103,7 @@ def init_from_depth(
         # do not stack layers of Gaussians on the same surface.
         covered = np.zeros((gh, gw), bool)
         if pts:
-            P = np.concatenate(pts)
-            pc = P @ T_cam_world[v][:3, :3].T + T_cam_world[v][:3, 3]
-            z = pc[:, 2]
-            front = z > 1e-6
-            pc = pc[front]
-            xn, yn = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
-            u = np.floor(xn * K[v][0, 0] + K[v][0, 2]).astype(np.int64)
-            w = np.floor(yn * K[v][1, 1] + K[v][1, 2]).astype(np.int64)
-            inside = (u >= 0) & (u < W) & (w >= 0) & (w < H)
+            pc, xn, yn, u, w, inside = project(np.concatenate(pts), K[v], T_cam_world[v], W, H)
             u, w, pc, xn, yn = u[inside], w[inside], pc[inside], xn[inside], yn[inside]
             # compare distances along the ray (robust to depth maps of differently oriented views)
             ray = np.sqrt(1 + xn * xn + yn * yn)
