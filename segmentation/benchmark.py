@@ -100,7 +100,21 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
         lambda: estimate_depth(video.frames, cameras, None),
         lambda p, d: atomic_save_npz(p, depth=d.depth, confidence=d.confidence),
     )
+    _check_cached(folder, video, tracks, cameras, depth)
     return tracks, cameras, depth, times
+
+
+def _check_cached(folder: Path, video, tracks, cameras, depth) -> None:
+    """Refuse geometry cached for other frames or another working size (a changed max_frames or width)."""
+    n, size = len(video), (video.width, video.height)
+    got_n = {tracks.xy.shape[0], len(cameras)} | ({len(depth.depth)} if depth is not None else set())
+    got_size = {(cameras.width, cameras.height)} | ({depth.depth.shape[:0:-1]} if depth is not None else set())
+    if got_n != {n} or got_size != {size}:
+        raise SystemExit(
+            f"{folder}: the cached geometry is for {sorted(got_n)} frames at {sorted(got_size)} px, but the sequence "
+            f"now has {n} frames at {size[0]}x{size[1]} px; delete {folder} (or pass another --geometry folder) "
+            "to recompute it, or use the max_frames and width it was computed with"
+        )
 
 
 # ----------------------------------------------------------------------------- scoring helpers

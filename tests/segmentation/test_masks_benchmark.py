@@ -66,3 +66,26 @@ def test_benchmark_runs_on_a_short_davis_clip(tmp_path):
     seq = res["sequences"]["car-shadow"]
     assert seq["frames"] == 8 and seq["refined"]["iou"] > 20  # the car is found
     assert (out / "report.md").is_file() and (out / res["overlays"][0]).is_file()
+
+
+class _Video:
+    def __init__(self, n, width, height):
+        self.n, self.width, self.height = n, width, height
+
+    def __len__(self):
+        return self.n
+
+
+def test_cached_geometry_of_other_frames_is_refused(tmp_path):
+    from recon.types import Cameras, Depth, Tracks
+
+    n, w, h = 4, 16, 8
+    K = np.tile(np.array([[10.0, 0, 8], [0, 10.0, 4], [0, 0, 1]]), (n, 1, 1))
+    cams = Cameras(K=K, T_cam_world=np.tile(np.eye(4), (n, 1, 1)), width=w, height=h)
+    tracks = Tracks(xy=np.zeros((n, 3, 2), np.float32), visible=np.ones((n, 3), bool))
+    depth = Depth(depth=np.ones((n, h, w), np.float32), confidence=np.ones((n, h, w), np.float32))
+    benchmark._check_cached(tmp_path, _Video(n, w, h), tracks, cams, depth)  # consistent: no error
+    with pytest.raises(SystemExit, match="cached geometry is for \\[4\\] frames"):
+        benchmark._check_cached(tmp_path, _Video(n + 2, w, h), tracks, cams, depth)
+    with pytest.raises(SystemExit, match="delete"):
+        benchmark._check_cached(tmp_path, _Video(n, 2 * w, 2 * h), tracks, cams, None)
