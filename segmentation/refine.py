@@ -54,7 +54,7 @@ class RefineConfig:
     # RegionSegmenter
     superpixel_px: int = 8  # mean superpixel side in pixels
     compactness: float = 12.0  # SLIC compactness (higher = more regular superpixels)
-    merge_threshold: float = 1.0  # stop merging regions when their distance exceeds this
+    merge_threshold: float = 2.0  # stop merging regions when their distance exceeds this (chosen on synthetic validation clips)
     colour_scale: float = 12.0  # Lab distance that counts as 1
     semantic_weight: float = 1.0  # weight of (1 - cosine similarity) of semantic features
     edge_weight: float = 1.0  # weight of the mean Lab gradient along the shared boundary / colour_scale
