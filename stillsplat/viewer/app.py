@@ -8,6 +8,8 @@ dynamic, in ``DYNAMIC_RGB``, hidden until the panel's toggle shows them), ``/sfm
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import threading
 from typing import Any
@@ -167,9 +169,10 @@ class Viewer:
 
         self.scene = scene
         self.config = config or ViewerConfig()
-        self.server = viser.ViserServer(
-            host=self.config.host, port=self.config.port, verbose=self.config.verbose
-        )
+        with self._quiet():
+            self.server = viser.ViserServer(
+                host=self.config.host, port=self.config.port, verbose=self.config.verbose
+            )
         self._lock = threading.Lock()
         self._order = np.random.default_rng(self.config.seed).permutation(len(scene.splats))
         self.static_splats: Any = None
@@ -185,8 +188,12 @@ class Viewer:
             self._add_cameras()
             self._set_initial_camera()
         except BaseException:
-            self.server.stop()
+            self.stop()
             raise
+
+    def _quiet(self) -> contextlib.AbstractContextManager:
+        """viser prints its banner and stop message whatever ``verbose`` says: swallow them when quiet."""
+        return contextlib.nullcontext() if self.config.verbose else contextlib.redirect_stdout(io.StringIO())
 
     # -- scene ---------------------------------------------------------------------------------
 
@@ -443,7 +450,8 @@ class Viewer:
         return f"http://{host}:{self.server.get_port()}"
 
     def stop(self) -> None:
-        self.server.stop()
+        with self._quiet():
+            self.server.stop()
 
     def __enter__(self) -> Viewer:
         return self

@@ -127,6 +127,19 @@ def test_viewer_of_a_bare_ply_without_dynamic_gaussians(tmp_path):
         assert np.linalg.norm(v.server.initial_camera.look_at - scene.center) < 1e-6
 
 
+def test_quiet_viewer_prints_no_banner(tmp_path, capsys):
+    p = new_params(torch.randn(50, 3), torch.rand(50, 3), torch.full((50, 3), 0.05))
+    save_ply(p, tmp_path / "g.ply")
+    scene = load_scene(tmp_path / "g.ply", QUIET)
+    capsys.readouterr()
+    with Viewer(scene, ViewerConfig(port=free_port(), verbose=False)):
+        pass
+    assert "viser" not in capsys.readouterr().out
+    with Viewer(scene, ViewerConfig(port=free_port(), verbose=True)):
+        pass
+    assert "viser" in capsys.readouterr().out  # the banner, when not quiet
+
+
 def test_gaussians_shown_slider_resamples(viewer, scene):
     n = len(scene.splats)
     viewer.show_dynamic.value = True
