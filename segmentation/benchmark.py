@@ -90,6 +90,7 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
         lambda: estimate_cameras(video, progress=progress)[0],
         lambda p, c: c.save(p),
     )
+    _check_cached(folder, video, tracks, cameras, None)  # before depth is computed from these cameras
     try:
         from recon.depth import estimate_depth
     except ImportError:  # the depth stage is optional for the features
@@ -100,7 +101,7 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
         lambda: estimate_depth(video.frames, cameras, None),
         lambda p, d: atomic_save_npz(p, depth=d.depth, confidence=d.confidence),
     )
-    _check_cached(folder, video, tracks, cameras, depth)
+    _check_cached(folder, video, tracks, cameras, depth)  # a cached depth file of its own
     return tracks, cameras, depth, times
 
 
@@ -108,7 +109,7 @@ def _check_cached(folder: Path, video, tracks, cameras, depth) -> None:
     """Refuse geometry cached for other frames or another working size (a changed max_frames or width)."""
     n, size = len(video), (video.width, video.height)
     got_n = {tracks.xy.shape[0], len(cameras)} | ({len(depth.depth)} if depth is not None else set())
-    got_size = {(cameras.width, cameras.height)} | ({depth.depth.shape[:0:-1]} if depth is not None else set())
+    got_size = {(cameras.width, cameras.height)} | ({(depth.depth.shape[2], depth.depth.shape[1])} if depth is not None else set())
     if got_n != {n} or got_size != {size}:
         raise SystemExit(
             f"{folder}: the cached geometry is for {sorted(got_n)} frames at {sorted(got_size)} px, but the sequence "
