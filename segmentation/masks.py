@@ -7,13 +7,17 @@
 Coarse masks: every track of every window is classified by the trajectory classifier; its
 probability is splatted at its positions in the window's frames with a Gaussian whose width
 follows the track spacing, and normalised by the splatted weights (normalised convolution), so
-that the map interpolates between tracks. Far from any track the probability is 0. Pixels above
+that the map interpolates between tracks. The splat is edge-aware (a joint bilateral filter
+guided by the frame): a track's weight also falls off with the colour difference between the
+pixel and the track's own pixel, so that an object's probability stops at its outline instead of
+spreading into the background beside it. Far from any track the probability is 0. Pixels above
 the classification threshold α (the paper's 0.7) form the coarse mask, which the refinement
 (Algorithm 1) grows to the segments it overlaps.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +42,11 @@ class SegmentationConfig:
     threshold: float = 0.7  # α: tracks / pixels above this probability are dynamic
     splat_sigma: float = 0.7  # Gaussian splat width, as a share of the track spacing
     min_weight: float = 0.05  # pixels with less splatted weight than this have no evidence (p = 0)
+    # edge-aware splat: a track's weight also falls off with the Lab colour difference between it
+    # and the pixel, with this width (chosen on synthetic validation clips); None = plain Gaussian
+    splat_colour_sigma: float | None = 8.0
     max_tracks: int = 4096  # tracks per classifier call (larger windows are split)
+    tracks_per_window: int | None = None  # tracks classified per window; None = the weights' feature setting
     device: str | None = None  # torch device for the classifier and backbone; None = cpu
     progress: bool = True
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -128,6 +136,46 @@ def window_spacing(windows: list[WindowFeatures]) -> float:
     return float(np.median(np.concatenate(dists))) if dists else 8.0
 
 
+def _lab(image: np.ndarray) -> np.ndarray:
+    """[H, W, 3] uint8 RGB -> CIE Lab float32 (L in 0..100)."""
+    lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= 100.0 / 255.0
+    lab[..., 1:] -= 128.0
+    return lab
+
+
+def _bilateral_splat(
+    num: np.ndarray, den: np.ndarray, lab: np.ndarray, sigma: float, radius: int, colour_sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Joint bilateral filter of the sparse splat images num, den [H, W] guided by lab [H, W, 3].
+
+    The spatial kernel is the normalised Gaussian of cv2.GaussianBlur, so without colour
+    differences the result equals the plain blur (up to the kernel's truncation).
+    """
+    h, w = den.shape
+    ys, xs = np.nonzero(den)
+    g = cv2.getGaussianKernel(2 * radius + 1, sigma).ravel()
+    out_a = np.zeros(h * w, np.float64)
+    out_b = np.zeros(h * w, np.float64)
+    if len(ys) == 0:
+        return out_a.reshape(h, w).astype(np.float32), out_b.reshape(h, w).astype(np.float32)
+    src_num, src_den, src_lab = num[ys, xs], den[ys, xs], lab[ys, xs]
+    flat_lab = lab.reshape(-1, 3)
+    inv = -0.5 / colour_sigma**2
+    for dy in range(-radius, radius + 1):
+        ty = ys + dy
+        oky = (ty >= 0) & (ty < h)
+        for dx in range(-radius, radius + 1):
+            tx = xs + dx
+            ok = oky & (tx >= 0) & (tx < w)
+            idx = ty[ok] * w + tx[ok]
+            diff = flat_lab[idx] - src_lab[ok]
+            wgt = (g[dy + radius] * g[dx + radius]) * np.exp(inv * np.einsum("kc,kc->k", diff, diff))
+            out_a += np.bincount(idx, wgt * src_num[ok], minlength=h * w)
+            out_b += np.bincount(idx, wgt * src_den[ok], minlength=h * w)
+    return out_a.reshape(h, w).astype(np.float32), out_b.reshape(h, w).astype(np.float32)
+
+
 def coarse_probabilities(
     windows: list[WindowFeatures],
     probs: list[np.ndarray],
@@ -137,8 +185,16 @@ def coarse_probabilities(
     *,
     sigma: float,
     min_weight: float = 0.05,
+    guide: np.ndarray | None = None,
+    colour_sigma: float | None = None,
 ) -> np.ndarray:
-    """Normalised-convolution splat of per-track probabilities: [N, H, W] float32 in [0, 1]."""
+    """Normalised-convolution splat of per-track probabilities: [N, H, W] float32 in [0, 1].
+
+    With ``guide`` ([N, H, W, 3] uint8 frames) and ``colour_sigma`` (a Lab distance), the splat is
+    edge-aware (a joint bilateral filter): a track's weight at a pixel also falls off with the
+    colour difference between the pixel and the track's own pixel, so that a track's probability
+    does not spread across a colour edge.
+    """
     num = np.zeros((n, height, width), np.float32)
     den = np.zeros((n, height, width), np.float32)
     for wf, p in zip(windows, probs):
@@ -155,9 +211,13 @@ def coarse_probabilities(
     out = np.zeros_like(num)
     # weight of a lone track at its own position, to express min_weight in track units
     peak = 1.0 / (2 * np.pi * sigma**2)
+    bilateral = guide is not None and colour_sigma is not None and colour_sigma > 0
     for t in range(n):
-        a = cv2.GaussianBlur(num[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
-        b = cv2.GaussianBlur(den[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
+        if bilateral:
+            a, b = _bilateral_splat(num[t], den[t], _lab(guide[t]), sigma, ksize // 2, float(colour_sigma))
+        else:
+            a = cv2.GaussianBlur(num[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
+            b = cv2.GaussianBlur(den[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
         ok = b > min_weight * peak
         out[t][ok] = a[ok] / b[ok]
     return np.clip(out, 0.0, 1.0)
@@ -187,13 +247,18 @@ def segment_video(
         model, feat_cfg, _ = load_classifier(cfg.weights, device)
     else:
         feat_cfg = cfg.features
+    if cfg.tracks_per_window is not None:
+        feat_cfg = dataclasses.replace(feat_cfg, max_tracks=int(cfg.tracks_per_window))
     if backbone is None:
         backbone = build_backbone(cfg.backbone).to(device)
     sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=cfg.progress)
     spacing = window_spacing(windows)  # after thinning, not of all tracks
-    coarse = coarse_probabilities(windows, probs, n, H, W, sigma=cfg.splat_sigma * spacing, min_weight=cfg.min_weight)
+    coarse = coarse_probabilities(
+        windows, probs, n, H, W, sigma=cfg.splat_sigma * spacing, min_weight=cfg.min_weight,
+        guide=frames, colour_sigma=cfg.splat_colour_sigma,
+    )
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)
     final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)

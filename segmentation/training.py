@@ -322,13 +322,14 @@ def pixel_validation(
     """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips."""
     from recon.synthetic import make_clip
     from segmentation.features import WindowFeatures
-    from segmentation.masks import classify_windows, coarse_probabilities, window_spacing
+    from segmentation.masks import SegmentationConfig, classify_windows, coarse_probabilities, window_spacing
     from segmentation.metrics import mean_metrics, sequence_metrics
     from segmentation.refine import RefineConfig, RegionSegmenter, refine_masks
 
     paths = build_cache(cfg, "val", progress=False)[:clips]
     coarse_m, refined_m = {}, {}
     rcfg = RefineConfig()
+    seg = SegmentationConfig()  # the coarse masks of the pipeline
     for p in tqdm(paths, desc="pixel validation", disable=not progress, leave=False):
         w = load_window(p)
         if len(w.label) == 0:
@@ -338,7 +339,10 @@ def pixel_validation(
         wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
         probs = classify_windows(model, [wf])
         n, h, wd = clip.video.gt_masks.shape
-        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * window_spacing([wf]))[w.frames] > cfg.threshold
+        coarse = coarse_probabilities(
+            [wf], probs, n, h, wd, sigma=seg.splat_sigma * window_spacing([wf]), min_weight=seg.min_weight,
+            guide=clip.video.frames, colour_sigma=seg.splat_colour_sigma,
+        )[w.frames] > cfg.threshold
         gt = clip.video.gt_masks[w.frames]
         coarse_m[seed] = sequence_metrics(coarse, gt)
         if refine:

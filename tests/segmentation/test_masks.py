@@ -53,6 +53,28 @@ def test_coarse_probabilities_are_zero_far_from_tracks():
     assert out[0, :, 35:].max() == 0.0
 
 
+def test_edge_aware_splat_stops_at_colour_edges():
+    # dynamic tracks on the left third, static ones on the right third, no tracks in between;
+    # the image is red up to x = 24 and blue beyond
+    wf, p = _grid_window(lambda xy: (xy[:, 0] < 20).astype(float))
+    keep = (wf.xy[:, 0, 0] < 20) | (wf.xy[:, 0, 0] > 40)
+    wf = WindowFeatures(wf.frames, wf.ref, wf.track_ids[keep], wf.xy[keep], wf.visible[keep], wf.traj[keep], wf.sem[keep])
+    guide = np.zeros((2, 40, 60, 3), np.uint8)
+    guide[..., :24, :] = (200, 30, 30)
+    guide[..., 24:, :] = (30, 30, 200)
+    kw = dict(sigma=4.0, min_weight=0.01)
+    plain = coarse_probabilities([wf], [p[keep]], 2, 40, 60, **kw)
+    edge = coarse_probabilities([wf], [p[keep]], 2, 40, 60, guide=guide, colour_sigma=10.0, **kw)
+    # the plain splat carries the dynamic tracks' probability past the edge into the gap
+    assert plain[0, 20, 26] > 0.7
+    # the edge-aware one keeps it on the red side, where it is as sure as before
+    assert edge[0, 20, 26] < 0.05 and edge[0, 20, 21] > 0.95
+    # with one colour everywhere the edge-aware splat is the plain one
+    flat = np.full_like(guide, 100)
+    same = coarse_probabilities([wf], [p[keep]], 2, 40, 60, guide=flat, colour_sigma=10.0, **kw)
+    np.testing.assert_allclose(same, plain, atol=1e-5)
+
+
 def test_track_spacing():
     xy = np.stack(np.meshgrid(np.arange(0, 50, 5.0), np.arange(0, 30, 5.0)), -1).reshape(-1, 2)
     tracks = Tracks(np.repeat(xy[None], 3, 0).astype(np.float32), np.ones((3, len(xy)), bool))
