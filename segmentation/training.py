@@ -322,7 +322,12 @@ def pixel_validation(
     """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips."""
     from recon.synthetic import make_clip
     from segmentation.features import WindowFeatures
-    from segmentation.masks import SegmentationConfig, classify_windows, coarse_probabilities, window_spacing
+    from segmentation.masks import (
+        SegmentationConfig,
+        classify_windows,
+        coarse_probabilities,
+        window_spacing,
+    )
     from segmentation.metrics import mean_metrics, sequence_metrics
     from segmentation.refine import RefineConfig, RegionSegmenter, refine_masks
 

@@ -118,6 +118,27 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 
 
+def test_tracks_per_window_limits_the_classified_tracks(scene, monkeypatch):
+    import segmentation.masks as masks_mod
+
+    tracks, cams, depth, _ = scene(n=8)
+    frames = np.full((8, cams.height, cams.width, 3), 128, np.uint8)
+    video = Video(frames, [f"{i}" for i in range(8)])
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    sizes = []
+    real = masks_mod.classify_windows
+
+    def spy(model, windows, **kw):
+        sizes.extend(len(w) for w in windows)
+        return real(model, windows, **kw)
+
+    monkeypatch.setattr(masks_mod, "classify_windows", spy)
+    base = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
+    segment_video(video, tracks, cams, depth, base, model=model)
+    segment_video(video, tracks, cams, depth, SegmentationConfig(progress=False, features=FeatureConfig(window=8), tracks_per_window=50), model=model)
+    assert sizes[0] > 100 and 30 <= sizes[1] <= 50, sizes
+
+
 def test_classify_windows_splits_large_windows(scene):
     tracks, cams, depth, _ = scene()
     wins = video_features(tracks, cams, depth, None, FeatureConfig())

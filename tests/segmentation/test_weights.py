@@ -54,3 +54,29 @@ def test_committed_weights_classify_synthetic_validation_clips():
     # chance AP is the dynamic share of the tracks (about 0.15 to 0.3 here)
     assert np.nanmean(aps) >= 0.6 and np.nanmean(aps) >= 2 * np.mean(shares), (aps, shares)
     assert np.mean(ious) >= 30, ious
+
+
+@pytest.mark.slow
+def test_committed_weights_segment_a_synthetic_validation_clip():
+    """One held-out clip end to end through the mask stage: computed tracks and depth, the
+    generator's cameras, the committed weights, coarse masks and Algorithm 1 with defaults.
+
+    The clip is fixed by its settings, not picked by its result: the first validation seed, a
+    sideways-moving camera and one moving object of 30-50% of the frame height (17% of the pixels).
+    Measured: coarse IoU 70.8, refined IoU 90.9 (precision 92.0, recall 98.6)."""
+    from recon.depth import estimate_depth
+    from recon.tracks import compute_tracks
+    from segmentation.masks import SegmentationConfig, segment_video
+
+    _, _, info = load_classifier()
+    seed = int(info["train_config"]["val_seed"])
+    clip = make_clip(seed, num_frames=20, camera_motion="sideways", num_objects=1, object_size_range=(0.3, 0.5))
+    flows: dict = {}
+    tracks = compute_tracks(clip.video.frames, flows=flows)
+    depth = estimate_depth(clip.video.frames, clip.cameras, flows=flows)
+    masks = segment_video(clip.video, tracks, clip.cameras, depth, SegmentationConfig(progress=False))
+    gt = clip.video.gt_masks
+    assert 0.05 < gt.mean() < 0.5  # a moving object that neither vanishes nor fills the frame
+    refined = sequence_metrics(masks.final, gt)
+    assert refined["iou"] >= 70, refined
+    assert sequence_metrics(masks.coarse > 0.7, gt)["iou"] >= 50
