@@ -31,7 +31,7 @@ from recon.types import Cameras, Depth, Masks, Tracks, Video
 from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
 from segmentation.features import FeatureConfig, WindowFeatures, video_features
 from segmentation.network import NetworkConfig, TrajectoryClassifier
-from segmentation.refine import RefineConfig, build_segmenter, refine_masks
+from segmentation.refine import RefineConfig, build_segmenter, lab_image, refine_masks
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "segmenter.pt"
 
@@ -136,29 +136,22 @@ def window_spacing(windows: list[WindowFeatures]) -> float:
     return float(np.median(np.concatenate(dists))) if dists else 8.0
 
 
-def _lab(image: np.ndarray) -> np.ndarray:
-    """[H, W, 3] uint8 RGB -> CIE Lab float32 (L in 0..100)."""
-    lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
-    lab[..., 0] *= 100.0 / 255.0
-    lab[..., 1:] -= 128.0
-    return lab
-
-
 def _bilateral_splat(
-    num: np.ndarray, den: np.ndarray, lab: np.ndarray, sigma: float, radius: int, colour_sigma: float
+    num: np.ndarray, den: np.ndarray, image: np.ndarray, sigma: float, radius: int, colour_sigma: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Joint bilateral filter of the sparse splat images num, den [H, W] guided by lab [H, W, 3].
+    """Joint bilateral filter of the sparse splat images num, den [H, W] guided by the RGB image.
 
     The spatial kernel is the normalised Gaussian of cv2.GaussianBlur, so without colour
     differences the result equals the plain blur (up to the kernel's truncation).
     """
     h, w = den.shape
     ys, xs = np.nonzero(den)
+    if len(ys) == 0:  # no track in this frame: nothing to splat, no colours needed
+        return np.zeros_like(den), np.zeros_like(den)
+    lab = lab_image(image)
     g = cv2.getGaussianKernel(2 * radius + 1, sigma).ravel()
     out_a = np.zeros(h * w, np.float64)
     out_b = np.zeros(h * w, np.float64)
-    if len(ys) == 0:
-        return out_a.reshape(h, w).astype(np.float32), out_b.reshape(h, w).astype(np.float32)
     src_num, src_den, src_lab = num[ys, xs], den[ys, xs], lab[ys, xs]
     flat_lab = lab.reshape(-1, 3)
     inv = -0.5 / colour_sigma**2
@@ -214,7 +207,7 @@ def coarse_probabilities(
     bilateral = guide is not None and colour_sigma is not None and colour_sigma > 0
     for t in range(n):
         if bilateral:
-            a, b = _bilateral_splat(num[t], den[t], _lab(guide[t]), sigma, ksize // 2, float(colour_sigma))
+            a, b = _bilateral_splat(num[t], den[t], guide[t], sigma, ksize // 2, float(colour_sigma))
         else:
             a = cv2.GaussianBlur(num[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
             b = cv2.GaussianBlur(den[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)

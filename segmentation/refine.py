@@ -140,6 +140,14 @@ def refine_masks(
 # ----------------------------------------------------------------------------- default backend
 
 
+def lab_image(image: np.ndarray) -> np.ndarray:
+    """[H, W, 3] uint8 RGB -> CIE Lab float32 (L in 0..100, a and b centred on 0)."""
+    lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= 100.0 / 255.0
+    lab[..., 1:] -= 128.0
+    return lab
+
+
 def _region_means(labels: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """labels [H, W] int in [0, n), values [H, W, C] -> per-label means [n, C]."""
     flat = labels.ravel()
@@ -171,9 +179,7 @@ class RegionSegmenter:
             raise ValueError(f"RegionSegmenter.set_image: expected [H, W, 3] uint8, got {image.shape} {image.dtype}")
         cfg = self.cfg
         h, w = image.shape[:2]
-        lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
-        lab[..., 0] *= 100.0 / 255.0
-        lab[..., 1:] -= 128.0
+        lab = lab_image(image)
         n_seg = max(2, (h * w) // max(1, cfg.superpixel_px**2))
         sp = slic(image, n_segments=n_seg, compactness=cfg.compactness, start_label=0, enforce_connectivity=True)
         sp = np.unique(sp, return_inverse=True)[1].reshape(h, w)
