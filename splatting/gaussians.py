@@ -73,41 +73,46 @@ def sh0_to_rgb(sh0: Tensor) -> Tensor:
     return sh0 * SH_C0 + 0.5
 
 
+def sh_basis(dirs: Tensor, degree: int) -> Tensor:
+    """Real SH basis functions [N, (degree+1)^2] (INRIA convention and signs) of unit directions
+    [N, 3], for degree <= 3."""
+    x, y, z = dirs.unbind(-1)
+    out = [torch.full_like(x, SH_C0)]
+    if degree > 0:
+        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
+    if degree > 1:
+        xx, yy, zz = x * x, y * y, z * z
+        xy, yz, xz = x * y, y * z, x * z
+        out += [
+            SH_C2[0] * xy,
+            SH_C2[1] * yz,
+            SH_C2[2] * (2.0 * zz - xx - yy),
+            SH_C2[3] * xz,
+            SH_C2[4] * (xx - yy),
+        ]
+        if degree > 2:
+            out += [
+                SH_C3[0] * y * (3 * xx - yy),
+                SH_C3[1] * xy * z,
+                SH_C3[2] * y * (4 * zz - xx - yy),
+                SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+                SH_C3[4] * x * (4 * zz - xx - yy),
+                SH_C3[5] * z * (xx - yy),
+                SH_C3[6] * x * (xx - 3 * yy),
+            ]
+    return torch.stack(out, dim=-1)
+
+
 def eval_sh(coeffs: Tensor, dirs: Tensor, degree: int) -> Tensor:
     """Evaluate real SH (INRIA convention, +0.5 offset, no clamp) up to ``degree``.
 
     coeffs: [N, K, 3] with K >= (degree+1)^2; dirs: [N, 3] unit view directions (camera -> point).
-    Returns colours [N, 3].
+    Returns colours [N, 3]. One batched product of the basis with the coefficients: indexing
+    coefficient by coefficient would make autograd write a full-size zero gradient per index.
     """
-    result = SH_C0 * coeffs[:, 0]
-    if degree > 0:
-        x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-        result = (
-            result - SH_C1 * y * coeffs[:, 1] + SH_C1 * z * coeffs[:, 2] - SH_C1 * x * coeffs[:, 3]
-        )
-        if degree > 1:
-            xx, yy, zz = x * x, y * y, z * z
-            xy, yz, xz = x * y, y * z, x * z
-            result = (
-                result
-                + SH_C2[0] * xy * coeffs[:, 4]
-                + SH_C2[1] * yz * coeffs[:, 5]
-                + SH_C2[2] * (2.0 * zz - xx - yy) * coeffs[:, 6]
-                + SH_C2[3] * xz * coeffs[:, 7]
-                + SH_C2[4] * (xx - yy) * coeffs[:, 8]
-            )
-            if degree > 2:
-                result = (
-                    result
-                    + SH_C3[0] * y * (3 * xx - yy) * coeffs[:, 9]
-                    + SH_C3[1] * xy * z * coeffs[:, 10]
-                    + SH_C3[2] * y * (4 * zz - xx - yy) * coeffs[:, 11]
-                    + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[:, 12]
-                    + SH_C3[4] * x * (4 * zz - xx - yy) * coeffs[:, 13]
-                    + SH_C3[5] * z * (xx - yy) * coeffs[:, 14]
-                    + SH_C3[6] * x * (xx - 3 * yy) * coeffs[:, 15]
-                )
-    return result + 0.5
+    basis = sh_basis(dirs, degree)  # [N, B]
+    b = basis.shape[1]
+    return torch.bmm(basis[:, None, :], coeffs[:, :b]).squeeze(1) + 0.5
 
 
 @dataclass
@@ -137,7 +142,7 @@ def colors_from_sh(params: Params, cam_center: Tensor, degree: int | None = None
     degree = max_degree if degree is None else min(degree, max_degree)
     if degree == 0:
         return sh0_to_rgb(params["sh0"][:, 0])
-    coeffs = torch.cat([params["sh0"], params["shN"]], dim=1)
+    coeffs = torch.cat([params["sh0"], params["shN"][:, : (degree + 1) ** 2 - 1]], dim=1)
     dirs = torch.nn.functional.normalize(params["means"] - cam_center, dim=-1)
     return eval_sh(coeffs, dirs, degree)
 

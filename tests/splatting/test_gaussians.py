@@ -12,6 +12,7 @@ from splatting.gaussians import (
     new_params,
     quat_to_rotmat,
     save_ply,
+    sh_basis,
 )
 
 
@@ -108,3 +109,27 @@ def test_sh_degree0_is_dc_and_higher_bands_vary_with_direction():
     coeffs = torch.cat([p["sh0"], p["shN"]], 1)
     d = torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
     assert not torch.allclose(eval_sh(coeffs, d, 3), eval_sh(coeffs, -d, 3))
+
+
+def test_sh_basis_is_orthonormal_on_the_sphere():
+    # real SH: the integral of Y_i Y_j over the sphere is delta_ij (checks the band constants)
+    d = torch.nn.functional.normalize(torch.randn(400_000, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)), dim=-1)
+    Y = sh_basis(d, 3)
+    gram = 4 * np.pi * (Y.T @ Y) / len(d)
+    assert Y.shape == (len(d), 16)
+    assert torch.allclose(gram, torch.eye(16, dtype=torch.float64), atol=0.02)
+
+
+def test_eval_sh_is_linear_in_the_coefficients_of_the_bands_used():
+    p = random_params(degree=3)
+    coeffs = torch.cat([p["sh0"], p["shN"]], 1)
+    d = torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
+    for degree in range(4):
+        b = (degree + 1) ** 2
+        want = (sh_basis(d, degree)[:, :, None] * coeffs[:, :b]).sum(1) + 0.5
+        assert torch.allclose(eval_sh(coeffs, d, degree), want, atol=1e-6)
+        # coefficients of higher bands do not matter
+        other = coeffs.clone()
+        other[:, b:] += 1.0
+        assert torch.allclose(eval_sh(other, d, degree), eval_sh(coeffs, d, degree))
+        assert torch.allclose(colors_from_sh(p, torch.tensor([0.0, 0.0, -3.0]), degree), eval_sh(coeffs, torch.nn.functional.normalize(p["means"] - torch.tensor([0.0, 0.0, -3.0]), dim=-1), degree))
