@@ -84,9 +84,10 @@ class TrainViews:
 class TrainResult:
     params: Params
     T_cam_world: Tensor  # [V, 4, 4] (refined when pose refinement is on)
-    curve: list[dict]  # {"step", "loss", "psnr", "gaussians"} every log_every steps
-    seconds: float
-    cpu_seconds: float
+    curve: list[dict]  # {"step", "loss", "psnr", "gaussians", "wall_s"} every log_every steps
+    seconds: float  # wall time of the whole training, across resumes
+    cpu_seconds: float  # process CPU time of the whole training, across resumes
+    resumed_from: int = 0  # step of the checkpoint this call resumed from (0 = a fresh start)
 
 
 def se3_exp(xi: Tensor) -> Tensor:
@@ -220,6 +221,7 @@ def train(
     curve: list[dict] = []
     running: float | None = None
     start_step = 0
+    spent = (0.0, 0.0)  # wall and CPU seconds of earlier calls that this one resumes
     order: list[int] = []
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.is_file():
@@ -236,6 +238,7 @@ def train(
         gen.set_state(state["generator"])
         curve, start_step, order = state["curve"], state["step"], state["order"]
         running = state["running"]
+        spent = tuple(state.get("spent", (0.0, 0.0)))
 
     def save(step: int) -> None:
         state = {
@@ -249,11 +252,16 @@ def train(
             "step": step,
             "order": order,
             "running": running,
+            "spent": elapsed(),
         }
         with atomic_path(ckpt) as tmp:
             torch.save(state, tmp)
 
     t0, c0 = time.perf_counter(), time.process_time()
+
+    def elapsed() -> tuple[float, float]:
+        return spent[0] + time.perf_counter() - t0, spent[1] + time.process_time() - c0
+
     decay = math.log(cfg.lr_means_final / cfg.lr_means) if cfg.lr_means > 0 else 0.0
     bar = tqdm(
         range(start_step + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False
@@ -296,6 +304,7 @@ def train(
                     "loss": round(running, 6),
                     "psnr": round(p, 3),
                     "gaussians": int(params["means"].shape[0]),
+                    "wall_s": round(elapsed()[0], 2),
                 }
             )
             bar.set_postfix(loss=f"{running:.4f}", psnr=f"{p:.2f}", n=params["means"].shape[0])
@@ -317,10 +326,12 @@ def train(
             if cfg.pose_refine
             else T0
         )
+    wall, cpu = elapsed()
     return TrainResult(
         params={k: v.detach() for k, v in params.items()},
         T_cam_world=T_final.detach(),
         curve=curve,
-        seconds=time.perf_counter() - t0,
-        cpu_seconds=time.process_time() - c0,
+        seconds=wall,
+        cpu_seconds=cpu,
+        resumed_from=start_step,
     )

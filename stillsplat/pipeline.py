@@ -425,7 +425,11 @@ class Pipeline:
                 "train_size": [W, H],
                 "train_views": len(ids),
                 "curve": res.curve,
+                # whole training, also when it resumed from a checkpoint of an interrupted run
+                # (the stage's own wall_s / cpu_s count this process only)
+                "train_wall_s": round(res.seconds, 2),
                 "train_cpu_s": round(res.cpu_seconds, 2),
+                "resumed_from_step": res.resumed_from,
             }
 
         self.runner.run("splat", fp, [path], run)

@@ -122,7 +122,7 @@ def test_checkpoint_resume_matches_uninterrupted(dataset, tmp_path):
     gt, Ts, Ks, imgs = dataset
     views = TrainViews(imgs[:6], Ks[:6], Ts[:6])
     cfg = TrainConfig(
-        iterations=40, checkpoint_every=10, densify=DensifyConfig(start=5, every=10), **FAST
+        iterations=40, checkpoint_every=10, log_every=5, densify=DensifyConfig(start=5, every=10), **FAST
     )
     full = train(perturbed(gt), views, cfg, progress=False)
 
@@ -138,6 +138,10 @@ def test_checkpoint_resume_matches_uninterrupted(dataset, tmp_path):
     for k in full.params:
         assert torch.allclose(full.params[k], resumed.params[k], atol=1e-6), k
     assert [c["step"] for c in resumed.curve] == [c["step"] for c in full.curve]
+    # timings cover the whole training: the interrupted call's time carries over the resume
+    assert full.resumed_from == 0 and resumed.resumed_from == 20
+    times = [c["wall_s"] for c in resumed.curve]
+    assert times == sorted(times) and resumed.seconds >= times[-1] - 0.01  # curve rounds to 0.01 s
 
 
 def test_pose_refinement_recovers_perturbed_camera(dataset):
