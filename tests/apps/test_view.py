@@ -113,9 +113,13 @@ def test_viewer_in_headless_chromium(browser_out):
         # the dynamic toggle adds the figure in magenta
         page.get_by_label("Dynamic Gaussians").check()
         wait_until(lambda: viewer.show_dynamic.value, 30, "the dynamic checkbox")
-        both = browser.wait_for_render(client, check=lambda r: magenta_share(r) > 0.005, timeout_s=60)
+        # (wait for a frame that has both: the first frame with magenta can be a partial one)
+        full = browser.coverage(static) - 0.01
+        both = browser.wait_for_render(
+            client, check=lambda r: magenta_share(r) > 0.005 and browser.coverage(r) >= full, timeout_s=60
+        )
         assert magenta_share(both) > 0.005  # the figure covers about 1.5% of this view
-        assert browser.coverage(both) >= browser.coverage(static) - 0.01
+        assert browser.coverage(both) >= full
 
         # clicking a frustum moves the view into that camera and selects its frame
         page.get_by_label("Camera frustums").check()
