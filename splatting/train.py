@@ -240,6 +240,11 @@ def train(
         running = state["running"]
         spent = tuple(state.get("spent", (0.0, 0.0)))
 
+    t0, c0 = time.perf_counter(), time.process_time()
+
+    def elapsed() -> tuple[float, float]:
+        return spent[0] + time.perf_counter() - t0, spent[1] + time.process_time() - c0
+
     def save(step: int) -> None:
         state = {
             "params": {k: v.detach() for k, v in params.items()},
@@ -256,11 +261,6 @@ def train(
         }
         with atomic_path(ckpt) as tmp:
             torch.save(state, tmp)
-
-    t0, c0 = time.perf_counter(), time.process_time()
-
-    def elapsed() -> tuple[float, float]:
-        return spent[0] + time.perf_counter() - t0, spent[1] + time.process_time() - c0
 
     decay = math.log(cfg.lr_means_final / cfg.lr_means) if cfg.lr_means > 0 else 0.0
     bar = tqdm(

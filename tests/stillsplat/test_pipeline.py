@@ -145,10 +145,10 @@ def test_interrupted_run_resumes(tmp_path):
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     resumed = load_ply(out / "gaussians.ply")
-    info = json.loads((out / "stages.json").read_text())["splat"]["info"]
+    stages = json.loads((out / "stages.json").read_text())
+    info = stages["splat"]["info"]
     assert info["resumed_from_step"] >= 10 and info["train_wall_s"] > 0  # it continued the checkpoint
     # the same training from scratch on the same inputs gives the same model
-    stages = json.loads((out / "stages.json").read_text())
     for k in ("splat", "renders"):
         stages.pop(k)
     (out / "stages.json").write_text(json.dumps(stages))
