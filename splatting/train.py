@@ -29,6 +29,10 @@ class TrainConfig:
     sh_degree: int = 3  # highest SH degree used (params may hold more bands)
     sh_increase_every: int = 1000  # raise the active degree by one every this many iterations
     ssim_lambda: float = 0.2
+    # exclude zero-weight pixels from the SSIM windows of their neighbours too (photometric_loss):
+    # removes the ghosts the windows paint behind well-masked objects, but leaves the pixels of
+    # wrongly masked static regions with no signal at all (measured in README.md; off by default)
+    masked_ssim_windows: bool = False
     lr_means: float = 1.6e-4  # x scene scale, decayed exponentially to lr_means_final
     lr_means_final: float = 1.6e-6
     lr_scales: float = 5e-3
@@ -280,7 +284,11 @@ def train(
         out = render(params, T, K_all[v], W, H, sh_degree=degree, background=bg)
         out.means2d.retain_grad()
         loss = photometric_loss(
-            out.color, images[v], None if weights is None else weights[v], cfg.ssim_lambda
+            out.color,
+            images[v],
+            None if weights is None else weights[v],
+            cfg.ssim_lambda,
+            masked_ssim_windows=cfg.masked_ssim_windows,
         )
         loss.backward()
         if out.means2d.grad is not None:
