@@ -185,6 +185,29 @@ def test_loss_weights_exclude_pixels(dataset):
     assert p_masked > p_plain + 5
 
 
+def test_masked_ssim_windows_make_masked_pixels_carry_no_information(dataset):
+    # an "object" over the same pixels of every view, masked out: with masked SSIM windows the
+    # model cannot depend on what the masked pixels hold; by default the SSIM windows of their
+    # neighbours still see them
+    gt, Ts, Ks, imgs = dataset
+    clean = imgs[:6]
+    corrupted = clean.clone()
+    corrupted[:, 10:30, 20:45] = torch.tensor([1.0, 0.0, 1.0])
+    weights = torch.ones(6, H, W)
+    weights[:, 10:30, 20:45] = 0
+    base = dict(iterations=40, densify=DensifyConfig(enabled=False), **FAST)
+
+    def fit(images, masked_windows):
+        cfg = TrainConfig(masked_ssim_windows=masked_windows, **base)
+        return train(perturbed(gt), TrainViews(images, Ks[:6], Ts[:6], weights), cfg, progress=False)
+
+    on_clean, on_corrupted = fit(clean, True), fit(corrupted, True)
+    for k in on_clean.params:
+        assert torch.equal(on_clean.params[k], on_corrupted.params[k]), k
+    off_clean, off_corrupted = fit(clean, False), fit(corrupted, False)
+    assert not torch.equal(off_clean.params["sh0"], off_corrupted.params["sh0"])
+
+
 def test_strategy_ops_keep_optimizer_in_step():
     p = {k: v.requires_grad_(True) for k, v in gt_scene(10).items()}
     opts = {k: torch.optim.Adam([v], lr=0.01) for k, v in p.items()}
