@@ -184,13 +184,18 @@ class Pipeline:
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
-        # the content, not only the names: a scene folder rewritten in place must not reuse stages
+        # the content, not the folder's path: a scene rewritten in place must not reuse stages, and
+        # a scene moved or copied elsewhere (same frames, masks and COLMAP model) reuses them all
         content = hashlib.sha1(np.ascontiguousarray(video.frames).data)
         if video.gt_masks is not None:
             content.update(np.packbits(video.gt_masks).data)
+        if scene.cameras is not None:
+            for a in (scene.cameras.K, scene.cameras.T_cam_world):
+                content.update(np.ascontiguousarray(a, np.float64).data)
+        if scene.points is not None:
+            content.update(np.ascontiguousarray(scene.points.xyz, np.float64).data)
         fp = fingerprint(
             "frames",
-            str(self.scene_path.resolve()),
             stage_config(self.cfg.scene),
             video.names,
             content.hexdigest(),
@@ -217,6 +222,9 @@ class Pipeline:
             return {"frames": len(video), "notes": scene.notes}
 
         self.runner.run("frames", fp, [self.out / "frames", self.out / "scene.json"], run)
+        info = read_json(self.out / "scene.json")
+        if info.get("source") != str(self.scene_path):  # reused from the scene's old location
+            atomic_write_json(self.out / "scene.json", {**info, "source": str(self.scene_path)})
         return video
 
     def _geometry_source(self, name: str, files: list[str]) -> bool:

@@ -87,6 +87,25 @@ def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsy
     assert "[depth] reusing" in log and "[splat] running" in log
 
 
+def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"), quiet=True)
+    before = (tmp_path / "out" / "gaussians.ply").read_bytes()
+    moved = scene.rename(tmp_path / "moved")
+    run_pipeline(moved, tmp_path / "out", tiny_cfg("masks=gt"))
+    log = capsys.readouterr().out
+    for stage in ("frames", "tracks", "cameras", "depth", "masks", "splat", "renders"):
+        assert f"[{stage}] reusing" in log, stage
+    assert (tmp_path / "out" / "gaussians.ply").read_bytes() == before
+    assert json.loads((tmp_path / "out" / "scene.json").read_text())["source"] == str(moved)
+    # the same names with other content still recompute
+    first = sorted((moved / "images").iterdir())[0]
+    img = cv2.imread(str(first))
+    cv2.imwrite(str(first), 255 - img)
+    run_pipeline(moved, tmp_path / "out", tiny_cfg("masks=gt"))
+    assert "[frames] running" in capsys.readouterr().out
+
+
 def test_masks_none_and_gt_need_gt(tmp_path):
     scene = tiny_clip(tmp_path, seed=2, num_objects=1)
     (scene / "masks").rename(scene / "elsewhere")
