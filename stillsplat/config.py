@@ -4,7 +4,7 @@ A configuration is a (possibly nested) dataclass. Values come, in increasing pri
 dataclass defaults, a YAML file (``--config configs/NAME.yaml``) and ``--set key.sub=value``
 overrides. Unknown keys and values of the wrong type are errors that name the key.
 
-    cfg = load_config(PipelineConfig, "configs/fast.yaml", ["splat.iterations=500"])
+    cfg = load_config(PipelineConfig, "configs/fast.yaml", ["splat.train.iterations=500"])
     save_config(cfg, out / "config.yaml")
 """
 
@@ -202,5 +202,5 @@ def add_config_arguments(
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one setting, e.g. --set splat.iterations=2000 (repeatable)",
+        help="override one setting, e.g. --set splat.train.iterations=2000 (repeatable)",
     )

@@ -59,3 +59,21 @@ def test_save_round_trip(tmp_path):
     save_config(cfg, tmp_path / "out.yaml")
     assert yaml.safe_load((tmp_path / "out.yaml").read_text()) == to_dict(cfg)
     assert load_config(Outer, tmp_path / "out.yaml") == cfg
+
+
+def test_the_set_example_in_the_help_is_a_valid_pipeline_setting():
+    import argparse
+    import re
+
+    from stillsplat.config import add_config_arguments
+    from stillsplat.pipeline import PipelineConfig
+
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    example = re.search(r"e\.g\. --set (\S+)", " ".join(parser.format_help().split())).group(1)
+    key, value = example.split("=")
+    cfg = load_config(PipelineConfig, None, [example])
+    node = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    assert str(node) == value
