@@ -88,6 +88,9 @@ class PipelineConfig:
     splat: SplatConfig = field(default_factory=SplatConfig)
 
 
+LONG_CLIP_FRAMES = 150  # above this many frames the pipeline suggests keeping fewer
+
+
 class PipelineError(RuntimeError):
     """A failure the user can act on (the message says what to do)."""
 
@@ -184,6 +187,14 @@ class Pipeline:
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
+        for note in scene.notes:  # conversions and choices made while loading (also in scene.json)
+            self._log(f"[frames] {note}")
+        if len(video) > LONG_CLIP_FRAMES:
+            self._log(
+                f"[frames] {len(video)} frames: the time of every stage grows with the frame count "
+                "(a 50-frame clip takes about 5 minutes on 2 CPU cores with configs/fast.yaml); for a "
+                "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
+            )
         # the content, not the folder's path: a scene rewritten in place must not reuse stages, and
         # a scene moved or copied elsewhere (same frames, masks and COLMAP model) reuses them all
         content = hashlib.sha1(np.ascontiguousarray(video.frames).data)

@@ -106,6 +106,24 @@ def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
     assert "[frames] running" in capsys.readouterr().out
 
 
+def test_loading_notes_and_a_long_clip_hint_are_printed(tmp_path, capsys, monkeypatch):
+    import stillsplat.pipeline as pipeline_module
+
+    scene = tiny_clip(tmp_path, seed=3, num_frames=5)
+    (scene / "images" / "notes.txt").write_text("not a frame")
+    monkeypatch.setattr(pipeline_module, "LONG_CLIP_FRAMES", 4)
+    pipe = pipeline_module.Pipeline(scene, tmp_path / "out", tiny_cfg())
+    pipe.out.mkdir()
+    assert len(pipe.stage_frames()) == 5
+    log = capsys.readouterr().out
+    assert "[frames] ignored 1 non-image file(s)" in log and "notes.txt" in log
+    assert "[frames] 5 frames:" in log and "scene.stride" in log
+    quiet = pipeline_module.Pipeline(scene, tmp_path / "out2", tiny_cfg(), quiet=True)
+    quiet.out.mkdir()
+    quiet.stage_frames()
+    assert capsys.readouterr().out == ""
+
+
 def test_masks_none_and_gt_need_gt(tmp_path):
     scene = tiny_clip(tmp_path, seed=2, num_objects=1)
     (scene / "masks").rename(scene / "elsewhere")
