@@ -45,6 +45,11 @@ class TrainConfig:
     pose_refine: bool = False  # learn a small SE(3) correction per camera
     lr_pose: float = 1e-4
     background: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # train against a random background colour each iteration (as 3DGS's --random_background): a
+    # surface then cannot stay partly transparent and let the fixed background stand in for its
+    # colour, so the model is opaque wherever it is seen. Right for photographs, which the scene
+    # covers everywhere; a target with empty space around an object needs the fixed background.
+    random_background: bool = True
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
@@ -222,6 +227,7 @@ def train(
     pose_opt = torch.optim.Adam([pose_delta], lr=cfg.lr_pose) if cfg.pose_refine else None
     dstate = strategy.init_state(params["means"].shape[0], dev)
     gen = torch.Generator().manual_seed(cfg.seed)
+    bg_gen = torch.Generator().manual_seed(cfg.seed + 1)  # its own stream: the view order is unchanged
     curve: list[dict] = []
     running: float | None = None
     start_step = 0
@@ -240,6 +246,8 @@ def train(
             pose_opt.load_state_dict(state["pose_opt"])
         dstate = state["densify"]
         gen.set_state(state["generator"])
+        if "bg_generator" in state:
+            bg_gen.set_state(state["bg_generator"])
         curve, start_step, order = state["curve"], state["step"], state["order"]
         running = state["running"]
         spent = tuple(state.get("spent", (0.0, 0.0)))
@@ -257,6 +265,7 @@ def train(
             "pose_opt": pose_opt.state_dict() if pose_opt is not None else None,
             "densify": dstate,
             "generator": gen.get_state(),
+            "bg_generator": bg_gen.get_state(),
             "curve": curve,
             "step": step,
             "order": order,
@@ -281,6 +290,8 @@ def train(
         v = order.pop()
         T = se3_exp(pose_delta[v : v + 1])[0] @ T0[v] if cfg.pose_refine else T0[v]
         degree = min(max_degree, (step - 1) // max(cfg.sh_increase_every, 1))
+        if cfg.random_background:
+            bg = torch.rand(bg.shape[0], generator=bg_gen, dtype=dt).to(dev)
         out = render(params, T, K_all[v], W, H, sh_degree=degree, background=bg)
         out.means2d.retain_grad()
         loss = photometric_loss(

@@ -7,7 +7,15 @@ from splatting import strategy
 from splatting.gaussians import new_params
 from splatting.losses import psnr
 from splatting.strategy import DensifyConfig
-from splatting.train import TrainConfig, TrainViews, render_views, scene_scale, se3_exp, train
+from splatting.train import (
+    TrainConfig,
+    TrainViews,
+    render,
+    render_views,
+    scene_scale,
+    se3_exp,
+    train,
+)
 
 
 def look_at(eye: torch.Tensor, target: torch.Tensor = torch.zeros(3)) -> torch.Tensor:
@@ -53,8 +61,15 @@ def gt_scene(n=150, seed=0):
 W, H = 64, 48
 K = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
 
+# the test scenes float in empty (black) space, so they train against the fixed black background
 FAST = dict(
-    lr_means=8e-4, lr_means_final=8e-6, lr_sh0=1e-2, lr_scales=1e-2, lr_quats=2e-3, sh_degree=0
+    lr_means=8e-4,
+    lr_means_final=8e-6,
+    lr_sh0=1e-2,
+    lr_scales=1e-2,
+    lr_quats=2e-3,
+    sh_degree=0,
+    random_background=False,
 )
 
 
@@ -122,7 +137,11 @@ def test_checkpoint_resume_matches_uninterrupted(dataset, tmp_path):
     gt, Ts, Ks, imgs = dataset
     views = TrainViews(imgs[:6], Ks[:6], Ts[:6])
     cfg = TrainConfig(
-        iterations=40, checkpoint_every=10, log_every=5, densify=DensifyConfig(start=5, every=10), **FAST
+        iterations=40,
+        checkpoint_every=10,
+        log_every=5,
+        densify=DensifyConfig(start=5, every=10),
+        **{**FAST, "random_background": True},  # its colour stream resumes too
     )
     full = train(perturbed(gt), views, cfg, progress=False)
 
@@ -158,6 +177,7 @@ def test_pose_refinement_recovers_perturbed_camera(dataset):
         lr_sh0=0,
         lr_shN=0,
         lr_staticness=0,
+        random_background=False,
         ssim_lambda=0.0,
         densify=DensifyConfig(enabled=False),
     )
@@ -206,6 +226,33 @@ def test_masked_ssim_windows_make_masked_pixels_carry_no_information(dataset):
         assert torch.equal(on_clean.params[k], on_corrupted.params[k]), k
     off_clean, off_corrupted = fit(clean, False), fit(corrupted, False)
     assert not torch.equal(off_clean.params["sh0"], off_corrupted.params["sh0"])
+
+
+def test_random_background_makes_a_covering_scene_opaque():
+    # a wall behind the test scene covers every pixel, as a photograph's scene does: trained from
+    # half-transparent Gaussians against black, the model can leave its surfaces see-through; against
+    # a random colour each iteration it cannot
+    g = torch.Generator().manual_seed(3)
+    ys, xs = torch.meshgrid(torch.linspace(-4, 4, 24), torch.linspace(-4, 4, 24), indexing="ij")
+    wall = torch.stack([xs.flatten(), ys.flatten(), torch.full((576,), 2.5)], dim=1)
+    n = wall.shape[0]
+    scene = new_params(wall, torch.rand(n, 3, generator=g), torch.full((n, 3), 0.25), opacity=0.99)
+    Ts = torch.stack([look_at(torch.tensor([0.3 * i - 0.45, 0.0, -3.0]), torch.tensor([0.0, 0.0, 2.5])) for i in range(4)])
+    Ks = K.expand(4, 3, 3)
+    imgs = render_views(scene, Ts, Ks, W, H)
+    start = {k: v.clone() for k, v in scene.items()}
+    start["opacities"] = torch.full((n,), -2.5)  # opacity 0.08
+    start["sh0"] = torch.zeros_like(scene["sh0"])
+
+    def mean_alpha(random_background):
+        cfg = TrainConfig(
+            iterations=150, densify=DensifyConfig(enabled=False), **{**FAST, "random_background": random_background}
+        )
+        params = train(start, TrainViews(imgs, Ks, Ts), cfg, progress=False).params
+        return float(torch.stack([render(params, T, k, W, H).alpha for T, k in zip(Ts, Ks)]).mean())
+
+    fixed, rand = mean_alpha(False), mean_alpha(True)
+    assert rand > 0.98 and 1 - rand < 0.5 * (1 - fixed), (fixed, rand)  # see-through part halved
 
 
 def test_strategy_ops_keep_optimizer_in_step():
