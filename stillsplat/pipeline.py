@@ -187,14 +187,6 @@ class Pipeline:
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
-        for note in scene.notes:  # conversions and choices made while loading (also in scene.json)
-            self._log(f"[frames] {note}")
-        if len(video) > LONG_CLIP_FRAMES:
-            self._log(
-                f"[frames] {len(video)} frames: the time of every stage grows with the frame count "
-                "(a 50-frame clip takes about 5 minutes on 2 CPU cores with configs/fast.yaml); for a "
-                "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
-            )
         # the content, not the folder's path: a scene rewritten in place must not reuse stages, and
         # a scene moved or copied elsewhere (same frames, masks and COLMAP model) reuses them all
         content = hashlib.sha1(np.ascontiguousarray(video.frames).data)
@@ -233,6 +225,14 @@ class Pipeline:
             return {"frames": len(video), "notes": scene.notes}
 
         self.runner.run("frames", fp, [self.out / "frames", self.out / "scene.json"], run)
+        for note in scene.notes:  # conversions and choices made while loading (also in scene.json)
+            self._log(f"[frames] {note}")
+        if len(video) > LONG_CLIP_FRAMES:
+            self._log(
+                f"[frames] {len(video)} frames: the time of every stage grows with the frame count "
+                "(a 50-frame clip takes about 5 minutes on 2 CPU cores with configs/fast.yaml); for a "
+                "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
+            )
         info = read_json(self.out / "scene.json")
         if info.get("source") != str(self.scene_path):  # reused from the scene's old location
             atomic_write_json(self.out / "scene.json", {**info, "source": str(self.scene_path)})
