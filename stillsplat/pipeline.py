@@ -234,8 +234,9 @@ class Pipeline:
                 "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
             )
         info = read_json(self.out / "scene.json")
-        if info.get("source") != str(self.scene_path):  # reused from the scene's old location
-            atomic_write_json(self.out / "scene.json", {**info, "source": str(self.scene_path)})
+        current = {"source": str(self.scene_path), "notes": scene.notes}
+        if any(info.get(k) != v for k, v in current.items()):  # reused from the scene's old location
+            atomic_write_json(self.out / "scene.json", {**info, **current})
         return video
 
     def _geometry_source(self, name: str, files: list[str]) -> bool:

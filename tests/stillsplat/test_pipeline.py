@@ -97,7 +97,10 @@ def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
     for stage in ("frames", "tracks", "cameras", "depth", "masks", "splat", "renders"):
         assert f"[{stage}] reusing" in log, stage
     assert (tmp_path / "out" / "gaussians.ply").read_bytes() == before
-    assert json.loads((tmp_path / "out" / "scene.json").read_text())["source"] == str(moved)
+    info = json.loads((tmp_path / "out" / "scene.json").read_text())
+    assert info["source"] == str(moved)
+    # the loading notes name the scene's new place too
+    assert any(str(moved) in n for n in info["notes"]) and not any(str(scene) in n for n in info["notes"])
     # the same names with other content still recompute
     first = sorted((moved / "images").iterdir())[0]
     img = cv2.imread(str(first))
