@@ -206,12 +206,15 @@ class Pipeline:
         self.fp["frames"] = fp
         self._scene = scene
 
+        # what depends on where the scene is now (rewritten below when the stage is reused)
+        current = {"source": str(self.scene_path), "notes": scene.notes}
+
         def run() -> dict:
             _write_frames(self.out / "frames", video.frames, ".jpg")
             atomic_write_json(
                 self.out / "scene.json",
                 {
-                    "source": str(self.scene_path),
+                    **current,
                     "names": video.names,
                     "width": video.width,
                     "height": video.height,
@@ -219,7 +222,6 @@ class Pipeline:
                     if video.full_size
                     else [video.width, video.height],
                     "has_gt_masks": video.gt_masks is not None,
-                    "notes": scene.notes,
                 },
             )
             return {"frames": len(video), "notes": scene.notes}
@@ -234,7 +236,6 @@ class Pipeline:
                 "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
             )
         info = read_json(self.out / "scene.json")
-        current = {"source": str(self.scene_path), "notes": scene.notes}
         if any(info.get(k) != v for k, v in current.items()):  # reused from the scene's old location
             atomic_write_json(self.out / "scene.json", {**info, **current})
         return video
