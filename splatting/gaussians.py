@@ -161,8 +161,10 @@ def new_params(
     opacity: float | Tensor = 0.1,
     staticness: float | Tensor = 1.0 - 1e-3,
     sh_degree: int = 0,
+    log_scales: bool = False,
 ) -> Params:
-    """Raw parameters from activated values. means [N,3], rgb [N,3] in [0,1], scales [N,3] > 0."""
+    """Raw parameters from activated values. means [N,3], rgb [N,3] in [0,1], scales [N,3] > 0
+    (or already their logs, with ``log_scales``)."""
     n = means.shape[0]
     dev, dt = means.device, means.dtype
     if quats is None:
@@ -171,7 +173,7 @@ def new_params(
     k = num_sh_bases(sh_degree)
     return {
         "means": means.clone(),
-        "scales": torch.log(scales).to(dt).clone(),
+        "scales": (scales if log_scales else torch.log(scales)).to(dt).clone(),
         "quats": quats.to(dt).clone(),
         "opacities": logit(torch.as_tensor(opacity, dtype=dt, device=dev).expand(n)).clone(),
         "sh0": rgb_to_sh0(rgb).to(dt).reshape(n, 1, 3).clone(),

@@ -137,5 +137,12 @@ def init_from_depth(
         d = np.full(len(xyz), 0.01)
     means = torch.from_numpy(xyz.astype(np.float32))
     colors = torch.from_numpy(rgb.astype(np.float32) / 255.0)
-    scales = torch.from_numpy(np.repeat(d[:, None], 3, axis=1).astype(np.float32))
-    return new_params(means, colors, scales, opacity=cfg.opacity, staticness=cfg.staticness, sh_degree=cfg.sh_degree)
+    # The log is taken here, in numpy, not by torch: torch's CPU log splits a tensor of this size
+    # over its intra-op threads, and on a loaded machine the first such call in a process now and
+    # then returns values up to 4e-5 off in the second thread's half (seen in about 1 of 100 fresh
+    # processes), so the starting model, and with it the training, would differ between runs.
+    log_scales = torch.from_numpy(np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
+    return new_params(
+        means, colors, log_scales, log_scales=True,
+        opacity=cfg.opacity, staticness=cfg.staticness, sh_degree=cfg.sh_degree,
+    )

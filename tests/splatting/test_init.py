@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from splatting.gaussians import activate
 from splatting.init import InitConfig, backproject, init_from_depth, off_mask
@@ -60,3 +61,19 @@ def test_off_mask_drops_points_seen_through_a_dynamic_pixel_in_any_view():
     keep = off_mask(np.concatenate([on_object, elsewhere, behind, outside]), K, T, dynamic)
     assert keep.tolist() == [False, True, True, True]
     assert off_mask(on_object, K, T, np.zeros_like(dynamic)).all()
+
+
+def test_initial_scales_are_the_rms_neighbour_spacing_with_its_log_taken_in_float64():
+    frames, depth, K, T = scene(V=1, H=60, W=80)
+    depth = depth * (1 + np.linspace(0, 1, 80, dtype=np.float32))[None, None, :]  # spacing varies
+    cfg = InitConfig(stride=1, max_points=10**6)
+    p = init_from_depth(frames, depth, np.ones_like(depth), K, T, None, cfg)
+    vs, us = np.mgrid[0:60, 0:80].reshape(2, -1)  # the order the pixels are taken in
+    xyz = backproject(depth[0], K[0], T[0], us, vs)
+    dist, _ = cKDTree(xyz).query(xyz, k=cfg.scale_neighbours + 1)
+    d = np.sqrt((dist[:, 1:] ** 2).mean(axis=1))
+    d = np.clip(d, np.percentile(d, 1) + 1e-9, np.percentile(d, 99))
+    assert p["means"].shape == (60 * 80, 3)
+    assert np.array_equal(p["means"].numpy(), xyz.astype(np.float32))
+    # bit for bit: the log is taken in numpy in float64 (torch's threaded CPU log is not used)
+    assert np.array_equal(p["scales"].numpy(), np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
