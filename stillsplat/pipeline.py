@@ -224,7 +224,7 @@ class Pipeline:
                     "has_gt_masks": video.gt_masks is not None,
                 },
             )
-            return {"frames": len(video), "notes": scene.notes}
+            return {"frames": len(video)}  # the notes are in scene.json, which follows a move
 
         self.runner.run("frames", fp, [self.out / "frames", self.out / "scene.json"], run)
         for note in scene.notes:  # conversions and choices made while loading (also in scene.json)
