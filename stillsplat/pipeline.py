@@ -39,6 +39,7 @@ from splatting.init import InitConfig, init_from_depth, off_mask
 from splatting.losses import psnr, ssim
 from splatting.train import TrainConfig, TrainViews, render_views, train
 from stillsplat.config import save_config, to_dict
+from stillsplat.cputhreads import warm_up as warm_up_threads
 from stillsplat.io import (
     atomic_dir,
     atomic_save_npz,
@@ -166,6 +167,7 @@ class Pipeline:
     # -- stages ---------------------------------------------------------------------------------
 
     def run(self) -> dict:
+        warm_up_threads()  # before any stage's torch work (stillsplat/cputhreads.py)
         self.out.mkdir(parents=True, exist_ok=True)
         save_config(self.cfg, self.out / "config.yaml")
         video = self.stage_frames()
