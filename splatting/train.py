@@ -50,9 +50,7 @@ class TrainConfig:
     # surface then cannot stay partly transparent and let the fixed background stand in for its
     # colour, so the model is opaque wherever it is seen. Right for photographs, which the scene
     # covers everywhere; a target with empty space around an object needs the fixed background.
-    # Off by default: with it the training is not always repeatable (README.md, Limitations),
-    # which breaks the same-result-on-resume guarantee.
-    random_background: bool = False
+    random_background: bool = True
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
