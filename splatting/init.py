@@ -137,10 +137,9 @@ def init_from_depth(
         d = np.full(len(xyz), 0.01)
     means = torch.from_numpy(xyz.astype(np.float32))
     colors = torch.from_numpy(rgb.astype(np.float32) / 255.0)
-    # The log is taken here, in numpy, not by torch: torch's CPU log splits a tensor of this size
-    # over its intra-op threads, and on a loaded machine the first such call in a process now and
-    # then returns values up to 4e-5 off in the second thread's half (seen in about 1 of 100 fresh
-    # processes), so the starting model, and with it the training, would differ between runs.
+    # The log is taken here, in numpy, not by torch's threaded CPU log: as a process's first op on
+    # the worker threads it now and then came out wrong (stillsplat/cputhreads.py), and the
+    # starting model, and with it the training, then differed between runs.
     log_scales = torch.from_numpy(np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
     return new_params(
         means, colors, log_scales, log_scales=True,

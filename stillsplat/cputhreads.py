@@ -19,7 +19,8 @@ _WARM: set[int] = set()
 
 def warm_up() -> None:
     """Run the common elementwise and matrix ops twice on tensors large enough to be split over
-    every intra-op thread (cheap: a few milliseconds, once per process and thread count)."""
+    every intra-op thread (10-60 ms the first time in a process, then nothing until the thread
+    count changes)."""
     threads = torch.get_num_threads()
     if threads in _WARM:
         return
