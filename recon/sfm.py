@@ -24,7 +24,9 @@ error, a plausible focal length and radial distortion, and **static consistency*
 when masks are known, else the image border), which catches a reconstruction of a followed moving
 object that registers every frame. A camera that does not move at all, or that only rotates (a
 rotation fitted to the static or border matches explains nearly all of them, sub-pixel), goes
-straight to ``rotation_only``.
+straight to ``rotation_only``. When no path passes, the first model that failed only the point
+count (at least ``min_points_fallback`` points: a small image has few features) is used before the
+rotation-only fallback, with a warning in ``Cameras.info``.
 
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
@@ -85,6 +87,9 @@ class CameraConfig:
     # acceptance checks
     min_registered_frac: float = 0.9
     min_points: int = 1000
+    # when no path passes every check, the first model that failed only the point count and has
+    # at least this many points is used: better than the rotation-only model's lack of parallax
+    min_points_fallback: int = 200
     max_reproj_px: float = 1.0
     f_over_w_range: tuple[float, float] = (0.3, 3.0)
     max_abs_k1: float = 1.0
@@ -418,6 +423,7 @@ class ColmapBackend:
         motion = camera_motion_px(video.frames, masks, cfg.static.border_frac)
         info["camera_motion_px"] = motion
         colmap_paths = [p for p in cfg.paths if p != "rotation_only"]
+        near = None  # (model, path, figures) of the best model that failed only the point count
         rotation = None  # (model, info, cpu seconds) of the rotation-only model, once fitted
         if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
             info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
@@ -487,6 +493,9 @@ class ColmapBackend:
                     }
                     attempt["cpu_s"] = time.process_time() - t0
                     attempts.append(attempt)
+                    few_points_only = len(reasons) == 1 and len(model.points) < cfg.min_points
+                    if few_points_only and len(model.points) >= cfg.min_points_fallback and near is None:
+                        near = (model, path, figures)
                     if not reasons:
                         bar.close()
                         info["reason"] = "passed all checks" + (
@@ -498,6 +507,15 @@ class ColmapBackend:
                         return finish(model, video, path, {**info, **figures})
                 bar.update(1)
         bar.close()
+        if near is not None:
+            model, path, figures = near
+            info["reason"] = (
+                f"no path passed every check; {path} failed only the point count "
+                f"({figures['points']} < {cfg.min_points}) and is used"
+            )
+            info["warnings"] = [f"few sparse points: {figures['points']} < {cfg.min_points}"]
+            info["checks"] = figures
+            return finish(model, video, path, {**info, **figures})
         if "rotation_only" not in cfg.paths:
             raise RuntimeError(
                 f"no camera path passed its checks ({'; '.join(a['path'] + ': ' + ', '.join(a['reasons']) for a in attempts)}); "

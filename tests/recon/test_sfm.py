@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -171,6 +173,28 @@ def test_camera_translation_synthetic_clip():
     assert err["rot_err_deg_median"] <= 1.0, err
     assert err["focal_err_rel"] <= 0.05, err
     assert err["tdir_err_deg_median"] <= 5.0, err
+
+
+def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
+    """When every path fails, one that failed only the point count is used, not rotation-only."""
+    from recon.synthetic import make_clip
+
+    clip = make_clip(
+        1, camera_motion="orbit", num_frames=12, photo_prob=1.0, focal_range=(0.6, 1.0),
+        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0,
+    )
+    cfg = CameraConfig(
+        num_threads=1, paths=("incremental", "rotation_only"), incremental_seeds=1, min_points=10**6
+    )
+    cams, _ = estimate_cameras(clip.video, cfg)
+    assert cams.info["path"] == "incremental", cams.info["attempts"]
+    assert "failed only the point count" in cams.info["reason"]
+    assert cams.info["warnings"] and all(not a["passed"] for a in cams.info["attempts"])
+    err = camera_errors(cams, clip.cameras)
+    assert err["rot_err_deg_median"] <= 1.0 and err["tdir_err_deg_median"] <= 5.0, err
+    # below the floor it is not used
+    cams, _ = estimate_cameras(clip.video, dataclasses.replace(cfg, min_points_fallback=10**6))
+    assert cams.info["path"] == "rotation_only"
 
 
 def test_colmap_then_opencv_png_import_order():
