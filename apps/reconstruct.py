@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     if not args.quiet:
-        keys = ("static_psnr_vs_truth", "static_ssim_vs_truth", "psnr_static_vs_input", "gaussians", "total_wall_s", "peak_rss_mb")
+        keys = ("static_psnr_vs_truth", "static_ssim_vs_truth", "static_psnr_vs_truth_seen", "psnr_static_vs_input", "gaussians", "total_wall_s", "peak_rss_mb")
         summary = ", ".join(f"{k}={metrics[k]}" for k in keys if k in metrics)
         print(f"done: {summary}")
     return 0

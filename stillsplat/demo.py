@@ -2,7 +2,10 @@
 
 The generator knows the true static background of every view, so the demo reports how close the
 static-scene renders come to it (``static_psnr_vs_truth``, ``static_ssim_vs_truth``) besides the
-mask metrics against the exact dynamic masks.
+mask metrics against the exact dynamic masks. Part of the background can stay hidden behind a
+moving object in every frame (an object that barely moves, or one that moves with the camera); no
+reconstruction from the clip can recover it, so ``static_psnr_vs_truth_seen`` leaves it out and
+``never_seen_fraction`` says how much of the image it is.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ def run_demo(
         num_objects=d.num_objects,
         focal_range=tuple(d.focal_range),
         object_size_range=tuple(d.object_size_range),
+        object_speed_range=tuple(d.object_speed_range),
         camera_speed_range=tuple(d.camera_speed_range),
     )
     clip = make_clip(cfg.seed, scfg)
@@ -43,11 +47,15 @@ def run_demo(
         atomic_write_json(scene_dir / "demo.json", marker)
     run_pipeline(scene_dir, out, cfg, force=force, quiet=quiet)
     metrics = read_json(out / "metrics.json")
-    metrics.update(static_truth_metrics(out, clip.static_frames))
+    metrics.update(static_truth_metrics(out, clip.static_frames, clip.never_seen()))
     metrics["demo"] = {
         "seed": cfg.seed,
         "motion": clip.info.get("motion", d.camera_motion),
         "frames": d.num_frames,
+        "objects": [
+            {k: o[k] for k in ("kind", "speed_px", "size_frac") if k in o}
+            for o in clip.info.get("objects", [])
+        ],
     }
     atomic_write_json(out / "metrics.json", metrics)
     return metrics

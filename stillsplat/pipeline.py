@@ -74,6 +74,7 @@ class DemoConfig:
     focal_range: tuple[float, float] = (0.9, 1.3)  # focal length / image width
     object_size_range: tuple[float, float] = (0.15, 0.4)  # apparent object height / image height
     camera_speed_range: tuple[float, float] = (2.0, 5.0)  # background motion, pixels per frame
+    object_speed_range: tuple[float, float] = (0.2, 12.0)  # object motion, pixels per frame
 
 
 @dataclass
@@ -543,8 +544,16 @@ def run_pipeline(scene: str | Path, out: str | Path, cfg: PipelineConfig, **kw) 
     return Pipeline(Path(scene), Path(out), cfg, **kw).run()
 
 
-def static_truth_metrics(out: Path, static_frames: np.ndarray) -> dict:
-    """PSNR/SSIM of OUT's renders against the true static-only views (known for synthetic scenes)."""
+def static_truth_metrics(
+    out: Path, static_frames: np.ndarray, never_seen: np.ndarray | None = None
+) -> dict:
+    """PSNR/SSIM of OUT's renders against the true static-only views (known for synthetic scenes).
+
+    never_seen: optional [N, H, W] bool, the background pixels that no frame shows
+    (``SyntheticClip.never_seen``). With it, ``static_psnr_vs_truth_seen`` is the PSNR over the
+    other pixels (mean over frames), and ``never_seen_fraction`` their share of all pixels: what
+    part of the gap to the truth no reconstruction from the clip could close.
+    """
     scene = read_json(out / "scene.json")
     n = len(scene["names"])
     renders = _read_images(out / "renders", n, ".png")
@@ -552,7 +561,14 @@ def static_truth_metrics(out: Path, static_frames: np.ndarray) -> dict:
     truth = _resize_stack(static_frames, W, H, cv2.INTER_AREA)
     r = torch.from_numpy(renders).float() / 255.0
     t = torch.from_numpy(truth).float() / 255.0
-    return {
+    result = {
         "static_psnr_vs_truth": round(float(np.mean([psnr(a, b) for a, b in zip(r, t)])), 3),
         "static_ssim_vs_truth": round(float(np.mean([float(ssim(a, b)) for a, b in zip(r, t)])), 4),
     }
+    if never_seen is not None:
+        hidden = _resize_stack(never_seen.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0
+        seen = torch.from_numpy(~hidden)
+        values = [psnr(a, b, m) for a, b, m in zip(r, t, seen) if bool(m.any())]
+        result["static_psnr_vs_truth_seen"] = round(float(np.mean(values)), 3)
+        result["never_seen_fraction"] = round(float(hidden.mean()), 4)
+    return result

@@ -41,6 +41,8 @@ def test_demo_small(tmp_path):
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert 0 < metrics["static_psnr_vs_truth"] < 99 and 0 < metrics["static_ssim_vs_truth"] <= 1
+    assert 0 <= metrics["never_seen_fraction"] < 1 and 0 < metrics["static_psnr_vs_truth_seen"] < 99
+    assert all(o["speed_px"] > 0 for o in metrics["demo"]["objects"])
     assert "mask_metrics" in metrics
     assert len(list((out / "renders").glob("*.png"))) == 6
     assert (out / "config.yaml").is_file()

@@ -219,3 +219,24 @@ def test_error_helpers_on_ground_truth():
     assert m["epe_median"] < 1e-3 and m["coverage"] == 1.0
     d = synthetic_depth_errors(clip, Depth(clip.depth * 2.0, np.ones_like(clip.depth)))
     assert d["abs_rel"] < 1e-6 and d["confident_fraction"] == 1.0
+
+
+def test_never_seen_is_the_background_that_no_frame_shows():
+    # a static camera and an object that does not move: nothing it covers is ever revealed
+    still = make_clip(
+        11, camera_motion="static", num_objects=1, object_speed_range=(0.001, 0.001),
+        jitter_prob=0.0, **SMALL, **CLEAN,
+    )
+    hidden = still.never_seen()
+    masks = still.video.gt_masks
+    assert hidden.shape == masks.shape and masks.any()
+    assert not (hidden & ~masks).any()  # only pixels under a moving object can be hidden
+    assert hidden.sum() >= 0.8 * masks.sum()  # (its outline may still change a little)
+    # a fast object under a translating camera reveals most of what it covers
+    moving = make_clip(
+        11, camera_motion="sideways", num_objects=1, object_speed_range=(8.0, 8.0),
+        **SMALL, **CLEAN,
+    )
+    hidden, masks = moving.never_seen(), moving.video.gt_masks
+    assert masks.any() and not (hidden & ~masks).any()
+    assert hidden.sum() < 0.5 * masks.sum()
