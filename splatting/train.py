@@ -51,7 +51,7 @@ class TrainConfig:
     # colour, so the model is opaque wherever it is seen. Right for photographs, which the scene
     # covers everywhere; a target with empty space around an object needs the fixed background.
     random_background: bool = True
-    seed: int = 0
+    seed: int = 0  # in the pipeline, added to the top-level seed (which also draws the demo scene)
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
     densify: strategy.DensifyConfig = field(default_factory=strategy.DensifyConfig)

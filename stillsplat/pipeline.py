@@ -391,8 +391,11 @@ class Pipeline:
         path = self.out / "gaussians.ply"
         ckpt = self.out / "cache" / f"train-{fp}.pt"
 
+        # splat.train.seed is added to the top-level seed: it varies the training alone
+        seed = self.cfg.seed + sc.train.seed
+
         def run() -> dict:
-            torch.manual_seed(self.cfg.seed)
+            torch.manual_seed(seed)
             W, H = self._train_size(video)
             cams = cameras.scaled(W, H)
             frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA)
@@ -417,7 +420,7 @@ class Pipeline:
                 cams.T_cam_world,
                 static,
                 sc.init,
-                seed=self.cfg.seed,
+                seed=seed,
                 extra_points=extra,
             )
             ids = list(range(0, len(video), max(1, sc.frame_stride)))
@@ -427,7 +430,7 @@ class Pipeline:
                 T_cam_world=torch.from_numpy(cams.T_cam_world[ids]).float(),
                 weights=torch.from_numpy(static[ids]),
             )
-            tcfg = dataclasses.replace(sc.train, seed=self.cfg.seed)
+            tcfg = dataclasses.replace(sc.train, seed=seed)
             ckpt.parent.mkdir(parents=True, exist_ok=True)
             res = train(params, views, tcfg, checkpoint=ckpt, progress=not self.quiet, desc="splat")
             save_ply(res.params, path)

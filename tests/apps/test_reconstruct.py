@@ -18,26 +18,27 @@ def run(*args, cwd=None):
     )
 
 
+TINY_DEMO = (
+    "--demo",
+    "--quiet",
+    "--set",
+    "demo.num_frames=6",
+    "--set",
+    "scene.width=128",
+    "--set",
+    "splat.width=128",
+    "--set",
+    "splat.train.iterations=30",
+    "--set",
+    "tracks.grid=[32,18]",
+    "--set",
+    "splat.init.max_points=3000",
+)
+
+
 def test_demo_small(tmp_path):
     out = tmp_path / "demo"
-    res = run(
-        "--demo",
-        "--out",
-        out,
-        "--quiet",
-        "--set",
-        "demo.num_frames=6",
-        "--set",
-        "scene.width=128",
-        "--set",
-        "splat.width=128",
-        "--set",
-        "splat.train.iterations=30",
-        "--set",
-        "tracks.grid=[32,18]",
-        "--set",
-        "splat.init.max_points=3000",
-    )
+    res = run(*TINY_DEMO, "--out", out)
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert 0 < metrics["static_psnr_vs_truth"] < 99 and 0 < metrics["static_ssim_vs_truth"] <= 1
@@ -46,6 +47,17 @@ def test_demo_small(tmp_path):
     assert "mask_metrics" in metrics
     assert len(list((out / "renders").glob("*.png"))) == 6
     assert (out / "config.yaml").is_file()
+
+
+def test_training_seed_varies_the_training_alone(tmp_path):
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out, seed in zip(outs, (0, 1)):
+        res = run(*TINY_DEMO, "--set", "splat.train.iterations=5", "--set", f"splat.train.seed={seed}", "--out", out)
+        assert res.returncode == 0, res.stderr
+    a, b = outs
+    assert (a / "input" / "demo.json").read_text() == (b / "input" / "demo.json").read_text()
+    assert np.array_equal(np.load(a / "masks.npz")["final"], np.load(b / "masks.npz")["final"])
+    assert (a / "gaussians.ply").read_bytes() != (b / "gaussians.ply").read_bytes()
 
 
 def test_missing_scene_is_a_clear_error(tmp_path):
