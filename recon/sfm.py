@@ -423,7 +423,7 @@ class ColmapBackend:
         motion = camera_motion_px(video.frames, masks, cfg.static.border_frac)
         info["camera_motion_px"] = motion
         colmap_paths = [p for p in cfg.paths if p != "rotation_only"]
-        near = None  # (model, path, figures) of the best model that failed only the point count
+        near = None  # (model, path, figures) of the first model that failed only the point count
         rotation = None  # (model, info, cpu seconds) of the rotation-only model, once fitted
         if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
             info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
