@@ -76,36 +76,28 @@ class SyntheticClip:
         ``depth_tol`` (relative; else static geometry occludes it). A point that no frame sees
         cannot be reconstructed from the clip by any method.
         """
+        from splatting.init import backproject, project  # (imports torch: not at module load)
+
         N, H, W = self.static_depth.shape
         masks = self.video.gt_masks
         out = np.zeros((N, H, W), bool)
         if masks is None:
             return out
-        K = self.cameras.K.astype(np.float64)
-        T = self.cameras.T_cam_world.astype(np.float64)
+        K, T = self.cameras.K, self.cameras.T_cam_world
         for i in range(N):
             ys, xs = np.nonzero(masks[i])
             if len(ys) == 0:
                 continue
-            z = self.static_depth[i, ys, xs].astype(np.float64)
-            pix = np.stack([xs + 0.5, ys + 0.5, np.ones(len(xs))], axis=1)
-            X_cam = (pix @ np.linalg.inv(K[i]).T) * z[:, None]
-            X = (X_cam - T[i, :3, 3]) @ T[i, :3, :3]  # world points
-            seen = np.zeros(len(z), bool)
+            X = backproject(self.static_depth[i], K[i], T[i], xs, ys)  # the hidden world points
+            seen = np.zeros(len(X), bool)
             for j in range(N):
                 if j == i:
                     continue
-                Xj = X @ T[j, :3, :3].T + T[j, :3, 3]
-                zj = Xj[:, 2]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    p = Xj @ K[j].T
-                    u = np.floor(p[:, 0] / p[:, 2])
-                    v = np.floor(p[:, 1] / p[:, 2])
-                ok = (zj > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-                rows = np.nonzero(ok & ~seen)[0]
-                ui, vi = u[rows].astype(np.int64), v[rows].astype(np.int64)
+                pc, _, _, u, v, inside = project(X, K[j], T[j], W, H)
+                rows = np.nonzero(inside & ~seen)[0]
+                zj, ui, vi = pc[rows, 2], u[rows], v[rows]
                 seen[rows] = ~masks[j, vi, ui] & (
-                    np.abs(self.static_depth[j, vi, ui] - zj[rows]) <= depth_tol * zj[rows]
+                    np.abs(self.static_depth[j, vi, ui] - zj) <= depth_tol * zj
                 )
             out[i, ys[~seen], xs[~seen]] = True
         return out
