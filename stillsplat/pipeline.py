@@ -74,7 +74,10 @@ class DemoConfig:
     focal_range: tuple[float, float] = (0.9, 1.3)  # focal length / image width
     object_size_range: tuple[float, float] = (0.15, 0.4)  # apparent object height / image height
     camera_speed_range: tuple[float, float] = (2.0, 5.0)  # background motion, pixels per frame
-    object_speed_range: tuple[float, float] = (0.2, 12.0)  # object motion, pixels per frame
+    # object motion, pixels per frame: at 3 px a frame the largest object (40% of 180 px) moves its
+    # own size over the 24 frames, so that the background it covers shows in some frame (the
+    # generator's full range starts at 0.2 px a frame: an object that hides its background for good)
+    object_speed_range: tuple[float, float] = (3.0, 10.0)
 
 
 @dataclass
