@@ -1,10 +1,13 @@
 """Train the trajectory classifier on synthetic clips and write its weights and validation figures.
 
     python apps/train_segmenter.py [--config FILE] [--set KEY=VALUE ...] [--quiet]
+    python apps/train_segmenter.py --config segmentation/weights/segmenter.yaml --validate-only
 
 Writes the weights (``out``, default segmentation/weights/segmenter.pt), the resolved training
 configuration (``<out stem>.yaml``) and the validation figures and training curve
 (``<out stem>.json``). Generated clips are cached under ``cache`` and reused by later runs.
+``--validate-only`` trains nothing: it recomputes the validation figures of the weights in ``out``
+and rewrites them in ``<out stem>.json`` and in the weights file (the weights stay as they are).
 """
 
 # ruff: noqa: E402
@@ -43,11 +46,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--validate-only",
+        action="store_true",
+        help="recompute the validation figures of the existing weights in `out` (no training)",
+    )
     args = parser.parse_args()
     cfg = load_config(TrainConfig, args.config, args.overrides)
     progress = not args.quiet
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
+    if args.validate_only:
+        validate_only(cfg, out, progress)
+        return
     wall0, cpu0 = time.time(), time.process_time()
     train_paths = build_cache(cfg, "train", progress=progress)
     val_paths = build_cache(cfg, "val", progress=progress)
@@ -84,6 +95,27 @@ def main() -> None:
     save_config(cfg, out.with_suffix(".yaml"))
     atomic_write_json(out.with_suffix(".json"), info)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    print(f"validation tracks: {final}")
+    print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
+
+
+def validate_only(cfg: TrainConfig, out: Path, progress: bool) -> None:
+    """Recompute the validation figures of the weights in ``out`` and rewrite them."""
+    from segmentation.masks import load_classifier
+    from stillsplat.io import read_json
+
+    if not out.is_file():
+        raise SystemExit(f"{out} does not exist: train the weights first (without --validate-only)")
+    model, features, payload_info = load_classifier(out)
+    val_windows = load_windows(build_cache(cfg, "val", progress=progress))
+    final = evaluate(model, val_windows, cfg.threshold)
+    pixels = pixel_validation(model, cfg, progress=progress)
+    summary = out.with_suffix(".json")
+    info = read_json(summary) if summary.is_file() else {}
+    info.update({"validation_tracks": final, "validation_pixels": pixels})
+    save_classifier(out, model, features, {**payload_info, "validation_tracks": final, "validation_pixels": pixels})
+    atomic_write_json(summary, info)
+    print(f"rewrote the validation figures in {summary} and {out}")
     print(f"validation tracks: {final}")
     print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
 

@@ -319,8 +319,11 @@ def cpu_count() -> int:
 def pixel_validation(
     model: TrajectoryClassifier, cfg: TrainConfig, clips: int = 20, *, refine: bool = True, progress: bool = True
 ) -> dict[str, Any]:
-    """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips."""
+    """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips,
+    made as the pipeline makes them (segmentation.masks.segment_video: the same splat, threshold,
+    prompt segmenter and semantic maps for the regions)."""
     from recon.synthetic import make_clip
+    from segmentation.backbone import build_backbone, semantic_maps
     from segmentation.features import WindowFeatures
     from segmentation.masks import (
         SegmentationConfig,
@@ -329,12 +332,14 @@ def pixel_validation(
         window_spacing,
     )
     from segmentation.metrics import mean_metrics, sequence_metrics
-    from segmentation.refine import RefineConfig, RegionSegmenter, refine_masks
+    from segmentation.refine import build_segmenter, refine_masks
 
     paths = build_cache(cfg, "val", progress=False)[:clips]
     coarse_m, refined_m = {}, {}
-    rcfg = RefineConfig()
-    seg = SegmentationConfig()  # the coarse masks of the pipeline
+    seg = SegmentationConfig()  # the masks of the pipeline
+    if refine:
+        backbone = build_backbone(seg.backbone)
+        segmenter = build_segmenter(seg.refine)
     for p in tqdm(paths, desc="pixel validation", disable=not progress, leave=False):
         w = load_window(p)
         if len(w.label) == 0:
@@ -351,7 +356,9 @@ def pixel_validation(
         gt = clip.video.gt_masks[w.frames]
         coarse_m[seed] = sequence_metrics(coarse, gt)
         if refine:
-            ref = refine_masks(clip.video.frames[w.frames], coarse, RegionSegmenter(rcfg), rcfg)
+            frames = clip.video.frames[w.frames]
+            sem = semantic_maps(backbone, torch.from_numpy(frames), stride=cfg.features.sem_stride)
+            ref = refine_masks(frames, coarse, segmenter, seg.refine, features=sem.numpy())
             refined_m[seed] = sequence_metrics(ref, gt)
     out: dict[str, Any] = {"clips": len(coarse_m), "coarse": mean_metrics(coarse_m)}
     if refine:

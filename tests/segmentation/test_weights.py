@@ -34,7 +34,7 @@ def test_committed_weights_classify_synthetic_validation_clips():
     well above the static ones, and the coarse masks overlap the moving objects.
 
     Measured with the committed weights on these four clips: see segmentation/weights/segmenter.json
-    for the 20-clip validation figures (track AP 0.83, refined pixel IoU 54)."""
+    for the 20-clip validation figures (track AP 0.83, refined pixel IoU 56)."""
     model, feat_cfg, info = load_classifier()
     train_cfg = info["train_config"]
     data_cfg = _build(SynthDataConfig, train_cfg["data"])
