@@ -52,6 +52,11 @@ class SegmentationConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    # temporal vote on the refined masks (temporal_vote): off by default until the end-to-end
+    # benchmark has been run with it
+    temporal_vote: bool = False
+    vote_radius: int = 4  # frames on each side
+    vote_share: float = 0.5  # share of the frames reached along the flow that must be dynamic
 
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
@@ -255,4 +260,71 @@ def segment_video(
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)
     final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)
+    if cfg.temporal_vote:
+        final = temporal_vote(final, frames, cfg.vote_radius, cfg.vote_share)
     return Masks(coarse=coarse, final=final)
+
+
+def temporal_vote(
+    masks: np.ndarray,  # [N, H, W] bool
+    frames: np.ndarray,  # [N, H, W, 3] uint8, the same resolution
+    radius: int = 4,
+    share: float = 0.5,
+    *,
+    fb_tol_px: float = 1.0,
+    flows: dict[tuple[int, int], np.ndarray] | None = None,
+) -> np.ndarray:
+    """A majority vote of each pixel's mask over the frames it can be followed into.
+
+    From every pixel of frame t, the optical flow between consecutive frames is chained up to
+    ``radius`` frames forward and backward, as long as the forward and backward flows agree (within
+    ``fb_tol_px``: the point is not occluded and the flow is reliable there). The pixel is dynamic
+    when at least ``share`` of the frames it reaches (itself included) are dynamic where it lands.
+    This fills frames where the masks lost a moving object (its tracks are short-lived), and drops
+    isolated false positives that the neighbouring frames do not confirm."""
+    from recon.tracks import compute_flow, make_dis
+
+    masks = np.asarray(masks, dtype=bool)
+    n, h, w = masks.shape
+    if frames.shape[:3] != masks.shape:
+        raise ValueError(f"temporal_vote: frames {frames.shape} and masks {masks.shape} disagree")
+    if n < 2 or radius < 1:
+        return masks.copy()
+    dis = make_dis()
+
+    def flow(i: int, j: int) -> np.ndarray:
+        if flows is not None and (i, j) in flows:
+            return flows[(i, j)]
+        f = compute_flow(frames[i], frames[j], dis=dis)
+        if flows is not None:
+            flows[(i, j)] = f
+        return f
+
+    fwd = [flow(t, t + 1) for t in range(n - 1)]
+    bwd = [flow(t + 1, t) for t in range(n - 1)]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    dyn = masks.astype(np.float32)
+    far = 1e3  # off-image samples: large flows that fail the consistency test
+
+    def at(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: float) -> np.ndarray:
+        return cv2.remap(img, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+    out = np.empty_like(masks)
+    for t in range(n):
+        votes, count = dyn[t].copy(), np.ones((h, w), np.float32)
+        for step in (1, -1):
+            x, y, ok, s = xx, yy, np.ones((h, w), bool), t
+            for _ in range(radius):
+                s2 = s + step
+                if not 0 <= s2 < n:
+                    break
+                there, back = (fwd[s], bwd[s]) if step == 1 else (bwd[s2], fwd[s2])
+                d = at(there, x, y, far)
+                x2, y2 = x + d[..., 0], y + d[..., 1]
+                b = at(back, x2, y2, far)
+                ok = ok & (np.hypot(d[..., 0] + b[..., 0], d[..., 1] + b[..., 1]) < fb_tol_px)
+                x, y, s = x2, y2, s2
+                votes += (at(dyn[s], x, y, 0.0) > 0.5) & ok
+                count += ok
+        out[t] = votes >= share * count
+    return out

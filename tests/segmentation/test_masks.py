@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from segmentation.masks import (
     load_classifier,
     save_classifier,
     segment_video,
+    temporal_vote,
     track_spacing,
     window_spacing,
 )
@@ -114,6 +117,8 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
     assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
     assert np.all(masks.final[masks.coarse > cfg.threshold])  # refinement only adds to the coarse mask
+    voted = segment_video(video, tracks, cams, depth, dataclasses.replace(cfg, temporal_vote=True), model=model)
+    assert np.array_equal(voted.final, temporal_vote(masks.final, frames, cfg.vote_radius, cfg.vote_share))
     with pytest.raises(ValueError, match="frames"):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 
@@ -148,3 +153,42 @@ def test_classify_windows_splits_large_windows(scene):
     assert whole[0].shape == (len(wins[0]),) and ((whole[0] >= 0) & (whole[0] <= 1)).all()
     split = classify_windows(model, wins, max_tracks=50)
     assert split[0].shape == whole[0].shape
+
+
+def _moving_square_clip(n=9, h=60, w=80, size=16, speed=3):
+    """A textured square sliding over a textured, still background: frames and true masks."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    bg = cv2.GaussianBlur(rng.uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), 1.5)
+    fg = cv2.GaussianBlur(rng.uniform(0, 255, (size, size, 3)).astype(np.float32), (0, 0), 1.0)
+    frames, truth = [], []
+    for t in range(n):
+        f, m = bg.copy(), np.zeros((h, w), bool)
+        x0, y0 = 10 + speed * t, 20
+        f[y0 : y0 + size, x0 : x0 + size] = fg
+        m[y0 : y0 + size, x0 : x0 + size] = True
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+        truth.append(m)
+    return np.stack(frames), np.stack(truth)
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_temporal_vote_fills_a_lost_frame_and_drops_a_lone_blob():
+    frames, truth = _moving_square_clip()
+    masks = truth.copy()
+    masks[4] = False  # the object lost in one frame
+    masks[6, 45:55, 5:15] = True  # a false positive on the background in another
+    out = temporal_vote(masks, frames, radius=4, share=0.5)
+    assert _iou(out[4], truth[4]) > 0.8
+    assert not out[6, 45:55, 5:15].any()
+    assert all(_iou(out[t], truth[t]) > 0.8 for t in range(len(truth)))
+    # a mask that every frame agrees on is kept as it is
+    assert _iou(temporal_vote(truth, frames)[2], truth[2]) > 0.9
+    # nothing to vote with
+    assert np.array_equal(temporal_vote(masks[:1], frames[:1]), masks[:1])
+    with pytest.raises(ValueError, match="disagree"):
+        temporal_vote(masks, frames[:3])
