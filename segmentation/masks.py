@@ -52,8 +52,9 @@ class SegmentationConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    # temporal vote on the refined masks (temporal_vote): off by default until the end-to-end
-    # benchmark has been run with it
+    # temporal vote on the refined masks (temporal_vote): better masks on DAVIS, but it masks some
+    # static pixels in every frame that were trained now and then, and blackswan's reconstruction
+    # suffers (README, Temporal vote); off by default
     temporal_vote: bool = False
     vote_radius: int = 4  # frames on each side
     vote_share: float = 0.5  # share of the frames reached along the flow that must be dynamic
