@@ -273,7 +273,6 @@ def temporal_vote(
     share: float = 0.5,
     *,
     fb_tol_px: float = 1.0,
-    flows: dict[tuple[int, int], np.ndarray] | None = None,
 ) -> np.ndarray:
     """A majority vote of each pixel's mask over the frames it can be followed into.
 
@@ -292,17 +291,8 @@ def temporal_vote(
     if n < 2 or radius < 1:
         return masks.copy()
     dis = make_dis()
-
-    def flow(i: int, j: int) -> np.ndarray:
-        if flows is not None and (i, j) in flows:
-            return flows[(i, j)]
-        f = compute_flow(frames[i], frames[j], dis=dis)
-        if flows is not None:
-            flows[(i, j)] = f
-        return f
-
-    fwd = [flow(t, t + 1) for t in range(n - 1)]
-    bwd = [flow(t + 1, t) for t in range(n - 1)]
+    fwd = [compute_flow(frames[t], frames[t + 1], dis=dis) for t in range(n - 1)]
+    bwd = [compute_flow(frames[t + 1], frames[t], dis=dis) for t in range(n - 1)]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     dyn = masks.astype(np.float32)
     far = 1e3  # off-image samples: large flows that fail the consistency test
