@@ -222,6 +222,20 @@ def coarse_probabilities(
     return np.clip(out, 0.0, 1.0)
 
 
+def coarse_masks(
+    windows: list[WindowFeatures], probs: list[np.ndarray], frames: np.ndarray, cfg: SegmentationConfig
+) -> np.ndarray:
+    """The coarse probability maps [N, H, W] of classified windows, splatted as the pipeline does
+    (``cfg``'s splat width, evidence floor and edge-aware colour width, guided by ``frames``
+    [N, H, W, 3] uint8); shared by :func:`segment_video` and the trainer's pixel validation."""
+    n, height, width = frames.shape[:3]
+    return coarse_probabilities(
+        windows, probs, n, height, width,
+        sigma=cfg.splat_sigma * window_spacing(windows),  # after thinning, not of all tracks
+        min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
+    )
+
+
 def segment_video(
     video: Video,
     tracks: Tracks,
@@ -253,11 +267,7 @@ def segment_video(
     sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=cfg.progress)
-    spacing = window_spacing(windows)  # after thinning, not of all tracks
-    coarse = coarse_probabilities(
-        windows, probs, n, H, W, sigma=cfg.splat_sigma * spacing, min_weight=cfg.min_weight,
-        guide=frames, colour_sigma=cfg.splat_colour_sigma,
-    )
+    coarse = coarse_masks(windows, probs, frames, cfg)
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)
     final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)

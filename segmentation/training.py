@@ -325,12 +325,7 @@ def pixel_validation(
     from recon.synthetic import make_clip
     from segmentation.backbone import build_backbone, semantic_maps
     from segmentation.features import WindowFeatures
-    from segmentation.masks import (
-        SegmentationConfig,
-        classify_windows,
-        coarse_probabilities,
-        window_spacing,
-    )
+    from segmentation.masks import SegmentationConfig, classify_windows, coarse_masks
     from segmentation.metrics import mean_metrics, sequence_metrics
     from segmentation.refine import build_segmenter, refine_masks
 
@@ -348,11 +343,7 @@ def pixel_validation(
         clip = make_clip(seed, **{**cfg.data.synthetic, "num_frames": int(w.info["num_frames"])})
         wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
         probs = classify_windows(model, [wf])
-        n, h, wd = clip.video.gt_masks.shape
-        coarse = coarse_probabilities(
-            [wf], probs, n, h, wd, sigma=seg.splat_sigma * window_spacing([wf]), min_weight=seg.min_weight,
-            guide=clip.video.frames, colour_sigma=seg.splat_colour_sigma,
-        )[w.frames] > cfg.threshold
+        coarse = coarse_masks([wf], probs, clip.video.frames, seg)[w.frames] > cfg.threshold
         gt = clip.video.gt_masks[w.frames]
         coarse_m[seed] = sequence_metrics(coarse, gt)
         if refine:

@@ -8,10 +8,10 @@ from segmentation.backbone import load_lite0
 from segmentation.features import WindowFeatures
 from segmentation.masks import (
     DEFAULT_WEIGHTS,
+    SegmentationConfig,
     classify_windows,
-    coarse_probabilities,
+    coarse_masks,
     load_classifier,
-    window_spacing,
 )
 from segmentation.metrics import sequence_metrics
 from segmentation.network import count_parameters
@@ -48,8 +48,8 @@ def test_committed_weights_classify_synthetic_validation_clips():
         aps.append(_ap(np.asarray(probs[0]), w.label.astype(bool)))
         shares.append(float(w.label.mean()))
         clip = make_clip(seed, **{**data_cfg.synthetic, "num_frames": int(w.info["num_frames"])})
-        n, h, wd = clip.video.gt_masks.shape
-        coarse = coarse_probabilities([wf], probs, n, h, wd, sigma=0.7 * window_spacing([wf]))[w.frames] > 0.7
+        seg = SegmentationConfig()  # the pipeline's splat and threshold
+        coarse = coarse_masks([wf], probs, clip.video.frames, seg)[w.frames] > seg.threshold
         ious.append(sequence_metrics(coarse, clip.video.gt_masks[w.frames])["iou"])
     # chance AP is the dynamic share of the tracks (about 0.15 to 0.3 here)
     assert np.nanmean(aps) >= 0.6 and np.nanmean(aps) >= 2 * np.mean(shares), (aps, shares)
@@ -66,7 +66,7 @@ def test_committed_weights_segment_a_synthetic_validation_clip():
     Measured: coarse IoU 70.8, refined IoU 90.9 (precision 92.0, recall 98.6)."""
     from recon.depth import estimate_depth
     from recon.tracks import compute_tracks
-    from segmentation.masks import SegmentationConfig, segment_video
+    from segmentation.masks import segment_video
 
     _, _, info = load_classifier()
     seed = int(info["train_config"]["val_seed"])
