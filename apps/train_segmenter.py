@@ -65,8 +65,7 @@ def main() -> None:
     gen_children = resource.getrusage(resource.RUSAGE_CHILDREN)
     train_windows, val_windows = load_windows(train_paths), load_windows(val_paths)
     model, history = train(cfg, train_windows, val_windows, progress=progress)
-    final = evaluate(model, val_windows, cfg.threshold)
-    pixels = pixel_validation(model, cfg, progress=progress)
+    final, pixels = validation_figures(model, cfg, val_windows, progress)
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
     sources = {}
     for w in train_windows:
@@ -95,6 +94,15 @@ def main() -> None:
     save_config(cfg, out.with_suffix(".yaml"))
     atomic_write_json(out.with_suffix(".json"), info)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    print_figures(final, pixels)
+
+
+def validation_figures(model, cfg: TrainConfig, val_windows: list, progress: bool) -> tuple[dict, dict]:
+    """The track figures on the validation windows and the pixel figures on the validation clips."""
+    return evaluate(model, val_windows, cfg.threshold), pixel_validation(model, cfg, progress=progress)
+
+
+def print_figures(final: dict, pixels: dict) -> None:
     print(f"validation tracks: {final}")
     print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
 
@@ -108,16 +116,14 @@ def validate_only(cfg: TrainConfig, out: Path, progress: bool) -> None:
         raise SystemExit(f"{out} does not exist: train the weights first (without --validate-only)")
     model, features, payload_info = load_classifier(out)
     val_windows = load_windows(build_cache(cfg, "val", progress=progress))
-    final = evaluate(model, val_windows, cfg.threshold)
-    pixels = pixel_validation(model, cfg, progress=progress)
+    final, pixels = validation_figures(model, cfg, val_windows, progress)
+    figures = {"validation_tracks": final, "validation_pixels": pixels}
     summary = out.with_suffix(".json")
     info = read_json(summary) if summary.is_file() else {}
-    info.update({"validation_tracks": final, "validation_pixels": pixels})
-    save_classifier(out, model, features, {**payload_info, "validation_tracks": final, "validation_pixels": pixels})
-    atomic_write_json(summary, info)
+    save_classifier(out, model, features, {**payload_info, **figures})
+    atomic_write_json(summary, {**info, **figures})
     print(f"rewrote the validation figures in {summary} and {out}")
-    print(f"validation tracks: {final}")
-    print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
+    print_figures(final, pixels)
 
 
 if __name__ == "__main__":

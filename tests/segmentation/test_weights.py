@@ -40,6 +40,7 @@ def test_committed_weights_classify_synthetic_validation_clips():
     data_cfg = _build(SynthDataConfig, train_cfg["data"])
     backbone = load_lite0()
     val_seed = int(train_cfg["val_seed"])
+    seg = SegmentationConfig()  # the pipeline's splat and threshold
     aps, ious, shares = [], [], []
     for seed in range(val_seed, val_seed + 4):  # the first validation clips, never seen in training
         w = make_training_window(seed, data_cfg, feat_cfg, backbone)
@@ -48,7 +49,6 @@ def test_committed_weights_classify_synthetic_validation_clips():
         aps.append(_ap(np.asarray(probs[0]), w.label.astype(bool)))
         shares.append(float(w.label.mean()))
         clip = make_clip(seed, **{**data_cfg.synthetic, "num_frames": int(w.info["num_frames"])})
-        seg = SegmentationConfig()  # the pipeline's splat and threshold
         coarse = coarse_masks([wf], probs, clip.video.frames, seg)[w.frames] > seg.threshold
         ious.append(sequence_metrics(coarse, clip.video.gt_masks[w.frames])["iou"])
     # chance AP is the dynamic share of the tracks (about 0.15 to 0.3 here)
