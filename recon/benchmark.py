@@ -135,9 +135,10 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
     """Camera, track and depth errors on synthetic clips with ground truth."""
     from recon.depth import estimate_depth
     from recon.evaluate import camera_errors
-    from recon.sfm import CameraConfig, estimate_cameras
+    from recon.sfm import SFM_PATHS, CameraConfig, estimate_cameras
     from recon.synthetic import make_clip
     from recon.synthetic.evaluate import synthetic_depth_errors, synthetic_track_errors
+    from recon.track_ba import refine_with_tracks
     from recon.tracks import compute_tracks
 
     rows = []
@@ -150,19 +151,29 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
                 "dynamic_frac": float(clip.video.gt_masks.mean()),
             }
             cams = None
+            flows: dict = {}
+            tracks = compute_tracks(clip.video.frames, flows=flows)
             for label, masks in (("none", None), ("gt", clip.video.gt_masks)):
                 t0 = time.process_time()
-                cams, _ = estimate_cameras(
-                    clip.video, CameraConfig(num_threads=args.threads, min_points=300), masks=masks
-                )
+                cfg = CameraConfig(num_threads=args.threads, min_points=300)
+                cams, _ = estimate_cameras(clip.video, cfg, masks=masks)
                 err = camera_errors(cams, clip.cameras)
                 row[f"masks_{label}"] = {
                     "path": cams.info["path"],
                     **err,
                     "cpu_s": time.process_time() - t0,
                 }
-            flows: dict = {}
-            tracks = compute_tracks(clip.video.frames, flows=flows)
+                # the same cameras refined on the dense tracks (what the pipeline uses)
+                if cams.info["path"] in SFM_PATHS:
+                    t0 = time.process_time()
+                    refined, _, ba = refine_with_tracks(
+                        cams, tracks, clip.video.frames, masks, cfg.track_ba
+                    )
+                    row[f"masks_{label}_track_ba"] = {
+                        "accepted": ba["accepted"],
+                        **camera_errors(refined, clip.cameras),
+                        "cpu_s": time.process_time() - t0,
+                    }
             row["tracks"] = synthetic_track_errors(clip, tracks)
             row["track_epe_px"] = row["tracks"]["epe_median"]
             # depth from the ground-truth cameras (the depth stage's own accuracy) ...
@@ -185,6 +196,23 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
             "clips_rot_le_1deg": int(sum(r <= 1.0 for r in rot)),
             "clips_focal_le_5pct": int(sum(f <= 0.05 for f in foc)),
             "clips": len(rows),
+        }
+        # the structure-from-motion clips, before and after the refinement on the tracks
+        sfm = [r for r in rows if f"masks_{label}_track_ba" in r]
+        pairs = [
+            (r[f"masks_{label}"][k], r[f"masks_{label}_track_ba"][k])
+            for r in sfm
+            for k in ("rot_err_deg_median", "tdir_err_deg_median")
+        ]
+        summary[f"masks_{label}_track_ba"] = {
+            "clips": len(sfm),
+            "accepted": int(sum(r[f"masks_{label}_track_ba"]["accepted"] for r in sfm)),
+            "rot_err_deg_median": [
+                float(np.median([p[i] for p in pairs[0::2]])) if sfm else None for i in (0, 1)
+            ],
+            "tdir_err_deg_median": [
+                float(np.nanmedian([p[i] for p in pairs[1::2]])) if sfm else None for i in (0, 1)
+            ],
         }
     for key in ("track_epe_px", "depth_abs_rel", "depth_abs_rel_est_cameras"):
         vals = [r[key] for r in rows if r.get(key) is not None and np.isfinite(r[key])]
@@ -209,10 +237,10 @@ def run_timing(args: argparse.Namespace) -> dict[str, Any]:
     }
     flows: dict = {}
     t0 = time.process_time()
-    compute_tracks(clip.video.frames, flows=flows)
+    tracks = compute_tracks(clip.video.frames, flows=flows)
     out["tracks_cpu_s"] = time.process_time() - t0
     t0 = time.process_time()
-    cams, _ = estimate_cameras(clip.video, CameraConfig(num_threads=args.threads))
+    cams, _ = estimate_cameras(clip.video, CameraConfig(num_threads=args.threads), tracks=tracks)
     out["cameras_cpu_s"] = time.process_time() - t0
     out["cameras_path"] = cams.info["path"]
     t0 = time.process_time()
@@ -252,13 +280,15 @@ def write_report(results: dict[str, Any], out: Path) -> None:
     if syn:
         lines += ["", "## Synthetic clips (ground truth)", ""]
         lines += [
-            "| motion | seed | dyn frac | path (no masks) | rot ° | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel (GT cams) | depth abs-rel (est. cams) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| motion | seed | dyn frac | path (no masks) | rot ° | rot ° refined on tracks | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel (GT cams) | depth abs-rel (est. cams) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in syn["clips"]:
             a, b = r["masks_none"], r["masks_gt"]
+            ba = r.get("masks_none_track_ba")
+            refined = "" if ba is None else f"{ba['rot_err_deg_median']:.2f}" + ("" if ba["accepted"] else " (kept SfM)")
             lines.append(
-                f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | "
+                f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | {refined} | "
                 f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | {b['focal_err_rel']:.3f} | "
                 f"{_fmt(r.get('track_epe_px'))} | {_fmt(r.get('depth_abs_rel'))} | "
                 f"{_fmt(r.get('depth_abs_rel_est_cameras'))} |"

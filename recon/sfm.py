@@ -30,7 +30,10 @@ rotation-only fallback, with a warning in ``Cameras.info``.
 
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
-first camera with the median point depth scaled to 1. ``Cameras.info`` records the path taken,
+first camera with the median point depth scaled to 1. Given the dense tracks, the poses of a
+structure-from-motion path are then refined on them (``recon.track_ba``: a robust bundle
+adjustment over far more points than the SIFT matches), and the sparse points become the refined
+track points. ``Cameras.info`` records the path taken,
 why, every attempt with its checks, and which frames were interpolated.
 
 Other backends (e.g. a learned pose/depth model) plug in through ``register_backend``.
@@ -59,9 +62,11 @@ from recon.pose_checks import (
     static_consistency,
 )
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
-from recon.types import Cameras, SparsePoints, Video
+from recon.track_ba import TrackBAConfig
+from recon.types import Cameras, SparsePoints, Tracks, Video
 
 PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
+SFM_PATHS = ("incremental", "fixed_focal", "global")  # the paths that triangulate points
 
 
 @dataclass
@@ -100,6 +105,7 @@ class CameraConfig:
     pan_min_inlier_frac: float = 0.9  # a rotation explaining this many matches ...
     pan_max_residual_px: float = 0.5  # ... this well makes the clip a pure pan (rotation_only)
     rotation: RotationModelConfig = field(default_factory=RotationModelConfig)
+    track_ba: TrackBAConfig = field(default_factory=TrackBAConfig)  # refinement on the dense tracks
     verbose: bool = False  # let COLMAP print its log
 
 
@@ -132,8 +138,12 @@ def estimate_cameras(
     masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic (GT or a previous pass)
     workdir: str | Path | None = None,  # keeps COLMAP's database and models when given
     progress: bool = False,
+    tracks: Tracks | None = None,  # dense tracks of the video: refine the SfM poses on them
 ) -> tuple[Cameras, SparsePoints]:
-    """Cameras for every frame of ``video`` (at its resolution) and sparse static points."""
+    """Cameras for every frame of ``video`` (at its resolution) and sparse static points.
+
+    With ``tracks`` (and ``cfg.track_ba.enabled``), the poses of a structure-from-motion path are
+    refined on the tracks (``recon.track_ba``); the rotation-only path is left as it is."""
     cfg = cfg or CameraConfig()
     n = len(video)
     if n < 2:
@@ -160,6 +170,16 @@ def estimate_cameras(
             f"camera backend {cfg.backend!r} returned {len(cams)} cameras of {cams.width}x{cams.height} "
             f"for {n} frames of {video.width}x{video.height}"
         )
+    if tracks is not None and cfg.track_ba.enabled and cams.info.get("path") in SFM_PATHS:
+        from recon.track_ba import refine_with_tracks
+
+        refined, refined_pts, ba_info = refine_with_tracks(
+            cams, tracks, video.frames, masks, cfg.track_ba
+        )
+        cams.info["track_ba"] = ba_info
+        if refined_pts is not None:
+            refined.info = cams.info
+            cams, pts = refined, refined_pts
     cams.names = list(video.names)
     cams.info.setdefault("backend", cfg.backend)
     cams.info["cpu_s"] = time.process_time() - t0

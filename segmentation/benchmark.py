@@ -87,7 +87,7 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
     cameras = _cached(
         folder / "cameras.json", "cameras_cpu_s", times,
         Cameras.load,
-        lambda: estimate_cameras(video, progress=progress)[0],
+        lambda: estimate_cameras(video, progress=progress, tracks=tracks)[0],
         lambda p, c: c.save(p),
     )
     _check_cached(folder, video, tracks, cameras, None)  # before depth is computed from these cameras

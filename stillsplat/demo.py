@@ -2,9 +2,10 @@
 
 The generator knows the true static background of every view, so the demo reports how close the
 static-scene renders come to it (``static_psnr_vs_truth``, ``static_ssim_vs_truth``) besides the
-mask metrics against the exact dynamic masks. Part of the background can stay hidden behind a
-moving object in every frame (an object that barely moves, or one that moves with the camera); no
-reconstruction from the clip can recover it, so ``static_psnr_vs_truth_seen`` leaves it out and
+mask metrics against the exact dynamic masks and the camera errors against the true cameras
+(``cameras_vs_truth``). Part of the background can stay hidden behind a moving object in every
+frame (an object that barely moves, or one that moves with the camera); no reconstruction from
+the clip can recover it, so ``static_psnr_vs_truth_seen`` leaves it out and
 ``never_seen_fraction`` says how much of the image it is.
 """
 
@@ -13,7 +14,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from recon.evaluate import camera_errors
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
+from recon.types import Cameras
 from stillsplat.config import to_dict
 from stillsplat.io import atomic_write_json, read_json
 from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
@@ -48,6 +51,11 @@ def run_demo(
     run_pipeline(scene_dir, out, cfg, force=force, quiet=quiet)
     metrics = read_json(out / "metrics.json")
     metrics.update(static_truth_metrics(out, clip.static_frames, clip.never_seen()))
+    # the estimated cameras against the generator's (rotation, focal, translation direction)
+    cams = Cameras.load(out / "cameras.json")
+    metrics["cameras_vs_truth"] = {
+        k: round(float(v), 4) for k, v in camera_errors(cams, clip.cameras).items()
+    }
     metrics["demo"] = {
         "seed": cfg.seed,
         "motion": clip.info.get("motion", d.camera_motion),

@@ -181,7 +181,7 @@ class Pipeline:
                 "(expected masks/ beside images/, or a DAVIS Annotations folder)"
             )
         tracks = self.stage_tracks(video)
-        cameras, points = self.stage_cameras(video)
+        cameras, points = self.stage_cameras(video, tracks)
         depth = self.stage_depth(video, cameras)
         masks = self.stage_masks(video, tracks, cameras, depth)
         self.stage_splat(video, cameras, points, depth, masks)
@@ -282,7 +282,7 @@ class Pipeline:
         with np.load(path) as d:
             return Tracks(xy=d["xy"], visible=d["visible"])
 
-    def stage_cameras(self, video: Video) -> tuple[Cameras, SparsePoints]:
+    def stage_cameras(self, video: Video, tracks: Tracks) -> tuple[Cameras, SparsePoints]:
         use_gt = self.cfg.masks == "gt" and self.geometry_from is None
         fp = fingerprint(
             "cameras",
@@ -290,6 +290,7 @@ class Pipeline:
             stage_config(self.cfg.cameras),
             use_gt,
             str(self.geometry_from),
+            self.fp["tracks"] if self.cfg.cameras.track_ba.enabled else None,
         )
         self.fp["cameras"] = fp
         files = [self.out / "cameras.json", self.out / "points.npz", self.out / "colmap"]
@@ -304,7 +305,7 @@ class Pipeline:
             else:
                 masks = video.gt_masks if use_gt else None
                 cams, pts = estimate_cameras(
-                    video, self.cfg.cameras, masks=masks, progress=not self.quiet
+                    video, self.cfg.cameras, masks=masks, progress=not self.quiet, tracks=tracks
                 )
             from recon.colmap_io import write_colmap_text
 
@@ -312,7 +313,11 @@ class Pipeline:
             atomic_save_npz(self.out / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
             with atomic_dir(self.out / "colmap") as tmp:
                 write_colmap_text(tmp / "sparse" / "0", cams, pts)
-            return {"path": cams.info.get("path"), "points": len(pts.xyz)}
+            return {
+                "path": cams.info.get("path"),
+                "points": len(pts.xyz),
+                "track_ba": cams.info.get("track_ba"),
+            }
 
         self.runner.run("cameras", fp, files, run)
         cams = Cameras.load(self.out / "cameras.json")

@@ -45,6 +45,9 @@ def test_demo_small(tmp_path):
     assert 0 <= metrics["never_seen_fraction"] < 1 and 0 < metrics["static_psnr_vs_truth_seen"] < 99
     assert all(o["speed_px"] > 0 for o in metrics["demo"]["objects"])
     assert "mask_metrics" in metrics
+    cam_err = metrics["cameras_vs_truth"]
+    assert 0 <= cam_err["rot_err_deg_median"] <= cam_err["rot_err_deg_max"] < 180
+    assert 0 <= cam_err["focal_err_rel"] < 10
     assert len(list((out / "renders").glob("*.png"))) == 6
     assert (out / "config.yaml").is_file()
 

@@ -1,0 +1,243 @@
+"""Refine structure-from-motion cameras on the dense point tracks: a robust bundle adjustment.
+
+    cameras, points, info = refine_with_tracks(cameras, tracks, frames, masks=None)
+
+The SfM stage fits its poses to a few thousand SIFT matches. On a short clip with a narrow field
+of view, rotation and translation nearly explain each other (the bas-relief ambiguity), and the
+mapper can settle a fraction of a degree away from the true rotation with a sub-pixel error. The
+dense tracks (tens of thousands, spread over the whole image, many frames long) pin the poses
+down much better. Each selected track is triangulated with the SfM cameras, then poses and points
+are adjusted together (Ceres, through pycolmap) with a Cauchy loss, so that the tracks on moving
+objects, which no static point explains, weigh little. The intrinsics stay fixed: the tracks of a
+short clip constrain the focal length poorly, and the SfM stage has already chosen it with checks.
+
+The refined poses are kept only when they stay close to the SfM ones (``max_rotation_change_deg``)
+and explain the tracks better (the median reprojection error drops); otherwise the SfM cameras are
+returned unchanged. The sparse points become the refined track points (the SIFT points would not
+fit the new poses), with their observations, in the same gauge as the SfM stage: world = first
+camera, median point depth 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from recon.types import Cameras, SparsePoints, Tracks
+
+
+@dataclass
+class TrackBAConfig:
+    enabled: bool = True
+    max_tracks: int = 5000  # tracks used, drawn at random among the long enough ones
+    min_length: int = 5  # frames a track must be visible in
+    loss_scale_px: float = 1.0  # Cauchy loss scale, pixels (residuals well above it weigh little)
+    max_iterations: int = 30  # Levenberg-Marquardt iterations (it converges in far fewer)
+    max_rotation_change_deg: float = 2.0  # refined poses further from the SfM ones are rejected
+    max_point_error_px: float = 2.0  # refined points with a larger mean error are not kept
+    mask_dilate_px: int = 3  # grow known dynamic masks by this much before dropping tracks on them
+    threads: int = 1  # Ceres threads (1: the same result on every run)
+    seed: int = 0
+
+
+def _triangulate(xy: np.ndarray, vis: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """DLT points [K, 3] of tracks xy [N, K, 2] (visible [N, K]) under projections P [N, 3, 4]."""
+    r1 = xy[..., 0:1] * P[:, None, 2] - P[:, None, 0]  # [N, K, 4]
+    r2 = xy[..., 1:2] * P[:, None, 2] - P[:, None, 1]
+    A = np.stack([r1, r2], 1) * vis[:, None, :, None]  # [N, 2, K, 4]
+    A = A.transpose(2, 0, 1, 3).reshape(xy.shape[1], -1, 4)
+    A = A / (np.linalg.norm(A, axis=-1, keepdims=True).mean(1, keepdims=True) + 1e-12)
+    _, _, vt = np.linalg.svd(A)
+    X = vt[:, -1]
+    w = X[:, 3:4]
+    return X[:, :3] / np.where(np.abs(w) < 1e-12, 1e-12, w)
+
+
+def _project(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels [N, K, 2] and depths [N, K] of points X [K, 3] under P [N, 3, 4]."""
+    Xh = np.concatenate([X, np.ones((len(X), 1))], 1)
+    y = np.einsum("nij,kj->nki", P, Xh)
+    z = y[..., 2]
+    return y[..., :2] / np.where(np.abs(z) < 1e-12, 1e-12, z)[..., None], z
+
+
+def _relative_rotation_change(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """Per frame, degrees between the rotations relative to frame 0 of two pose sets [N, 4, 4]."""
+    Ra, Rb = T_a[:, :3, :3], T_b[:, :3, :3]
+    d = np.einsum("nij,nkj->nik", Ra @ Ra[0].T, Rb @ Rb[0].T)
+    cos = np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
+def _points(rec, pids: list[int]) -> np.ndarray:
+    """[P, 3] positions of the points ``pids`` of a pycolmap reconstruction (NaN where deleted)."""
+    out = np.full((len(pids), 3), np.nan)
+    for j, pid in enumerate(pids):
+        if rec.exists_point3D(pid):
+            out[j] = rec.points3D[pid].xyz
+    return out
+
+
+def select_tracks(
+    tracks: Tracks, masks: np.ndarray | None, cfg: TrackBAConfig
+) -> np.ndarray:
+    """Indices of the tracks used: visible in ``min_length`` frames, never on a known dynamic pixel."""
+    vis = tracks.visible
+    ok = vis.sum(0) >= cfg.min_length
+    if masks is not None:
+        import cv2
+
+        dyn = np.asarray(masks, bool)
+        if cfg.mask_dilate_px > 0:
+            k = np.ones((2 * cfg.mask_dilate_px + 1,) * 2, np.uint8)
+            dyn = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in dyn])
+        n, h, w = dyn.shape
+        xy = np.nan_to_num(tracks.xy)
+        u = np.clip(xy[..., 0].astype(int), 0, w - 1)
+        v = np.clip(xy[..., 1].astype(int), 0, h - 1)
+        hit = dyn[np.arange(n)[:, None], v, u] & vis
+        ok &= ~hit.any(0)
+    ids = np.flatnonzero(ok)
+    if len(ids) > cfg.max_tracks:
+        rng = np.random.default_rng(cfg.seed)
+        ids = np.sort(rng.choice(ids, cfg.max_tracks, replace=False))
+    return ids
+
+
+def refine_with_tracks(
+    cameras: Cameras,
+    tracks: Tracks,
+    frames: np.ndarray | None = None,  # [N, H, W, 3] uint8, for the points' colours
+    masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic (known masks)
+    cfg: TrackBAConfig | None = None,
+) -> tuple[Cameras, SparsePoints | None, dict[str, Any]]:
+    """Cameras with poses refined on the tracks, their points, and what happened.
+
+    Returns ``(cameras, None, info)`` with the input cameras when the refinement is not accepted
+    (``info["accepted"]`` is False and ``info["reason"]`` says why)."""
+    import pycolmap
+
+    from recon.sfm import _bundle_adjust, _quiet_colmap, normalize_gauge
+
+    cfg = cfg or TrackBAConfig()
+    n = len(cameras)
+    if tracks.xy.shape[0] != n:
+        raise ValueError(f"refine_with_tracks: {n} cameras but tracks for {tracks.xy.shape[0]} frames")
+    ids = select_tracks(tracks, masks, cfg)
+    info: dict[str, Any] = {"accepted": False, "tracks": int(len(ids))}
+    if len(ids) < 50:
+        info["reason"] = f"too few tracks visible in {cfg.min_length}+ frames ({len(ids)})"
+        return cameras, None, info
+    vis = tracks.visible[:, ids]
+    xy = np.where(vis[..., None], np.nan_to_num(tracks.xy[:, ids].astype(np.float64)), 0.0)
+    K, T = cameras.K, cameras.T_cam_world
+    P = K @ T[:, :3, :]
+    X = _triangulate(xy, vis, P)
+    proj, z = _project(P, X)
+    err = np.linalg.norm(proj - xy, axis=-1)
+    # a point must lie in front of every camera that sees it and roughly explain its track
+    good = ((z > 0) | ~vis).all(0) & (np.where(vis, err, 0.0).max(0) < 50.0 * cfg.loss_scale_px)
+    keep = np.flatnonzero(good)
+    info["triangulated"] = int(len(keep))
+    if len(keep) < 50:
+        info["reason"] = f"too few tracks triangulate in front of the cameras ({len(keep)})"
+        return cameras, None, info
+
+    rec = pycolmap.Reconstruction()
+    for i in range(n):
+        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
+        cam = pycolmap.Camera(
+            model="PINHOLE", width=cameras.width, height=cameras.height,
+            params=[fx, fy, cx, cy], camera_id=i + 1,
+        )
+        rec.add_camera_with_trivial_rig(cam)
+    point_idx = np.full((n, len(keep)), -1, np.int64)
+    for i in range(n):
+        seen = np.flatnonzero(vis[i, keep])
+        point_idx[i, seen] = np.arange(len(seen))
+        img = pycolmap.Image(
+            name=f"{i:05d}", keypoints=xy[i, keep[seen]], camera_id=i + 1, image_id=i + 1
+        )
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(T[i, :3, :3]), T[i, :3, 3])
+        rec.add_image_with_trivial_frame(img, pose)
+    pids = []
+    for j, k in enumerate(keep):
+        track = pycolmap.Track()
+        for i in np.flatnonzero(vis[:, k]):
+            track.add_element(i + 1, int(point_idx[i, j]))
+        pids.append(rec.add_point3D(X[k], track, np.zeros(3, np.uint8)))
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    ba.refine_principal_point = False
+    ba.refine_extra_params = False
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = float(cfg.loss_scale_px)
+    ba.ceres.solver_options.max_num_iterations = int(cfg.max_iterations)
+    ba.ceres.solver_options.num_threads = int(cfg.threads) if cfg.threads > 0 else -1
+    try:
+        with _quiet_colmap(False):
+            # the points alone first: the SfM poses' best error, to compare the refined ones with
+            ba.refine_rig_from_world = False
+            _bundle_adjust(rec, ba)
+            X_fit = _points(rec, pids)
+            ba.refine_rig_from_world = True
+            _bundle_adjust(rec, ba)
+    except Exception as e:  # a failed adjustment leaves the SfM cameras as they are
+        info["reason"] = f"bundle adjustment failed: {e}"
+        return cameras, None, info
+
+    T_new = T.copy()
+    for img in rec.images.values():
+        T_new[int(img.name)][:3, :] = np.asarray(img.cam_from_world().matrix(), np.float64)
+    X_new = _points(rec, pids)
+    # the adjustment may drop a degenerate point: compare the points both steps kept
+    alive = np.isfinite(X_fit).all(1) & np.isfinite(X_new).all(1)
+    keep, X_fit, X_new = keep[alive], X_fit[alive], X_new[alive]
+    vis_k = vis[:, keep]
+    proj, _ = _project(P, X_fit)
+    before = float(np.median(np.linalg.norm(proj - xy[:, keep], axis=-1)[vis_k]))
+    proj, z = _project(K @ T_new[:, :3, :], X_new)
+    err_new = np.linalg.norm(proj - xy[:, keep], axis=-1)
+    after = float(np.median(err_new[vis_k]))
+    change = _relative_rotation_change(T, T_new)
+    info.update(
+        {
+            "median_error_px": [round(before, 4), round(after, 4)],
+            "max_rotation_change_deg": round(float(change.max()), 4),
+            "median_rotation_change_deg": round(float(np.median(change[1:])) if n > 1 else 0.0, 4),
+        }
+    )
+    if not np.isfinite(T_new).all() or not after < before:
+        info["reason"] = f"the adjustment did not lower the median track error ({before:.3f} -> {after:.3f} px)"
+        return cameras, None, info
+    if change.max() > cfg.max_rotation_change_deg:
+        info["reason"] = (
+            f"the refined rotations moved {change.max():.2f} deg from the SfM ones "
+            f"(> {cfg.max_rotation_change_deg}); the SfM cameras are kept"
+        )
+        return cameras, None, info
+
+    # the refined track points, with their observations, as the sparse points
+    mean_err = (err_new * vis_k).sum(0) / np.maximum(vis_k.sum(0), 1)
+    ok = (mean_err <= cfg.max_point_error_px) & ((z > 0) | ~vis_k).all(0)
+    sel = np.flatnonzero(ok)
+    rgb = np.zeros((len(sel), 3), np.uint8)
+    if frames is not None and len(sel):
+        first = vis_k[:, sel].argmax(0)
+        pix = xy[first, keep[sel]]
+        h, w = frames.shape[1:3]
+        u = np.clip(pix[:, 0].astype(int), 0, w - 1)
+        v = np.clip(pix[:, 1].astype(int), 0, h - 1)
+        rgb = frames[first, v, u]
+    of, op = np.nonzero(vis_k[:, sel])
+    points = SparsePoints(
+        X_new[sel], rgb, mean_err[sel], of, op, xy[of, keep[sel][op]].astype(np.float32)
+    )
+    T_out, points, _ = normalize_gauge(T_new, points, rescale=True)
+    new = Cameras(K.copy(), T_out, cameras.width, cameras.height, list(cameras.names), dict(cameras.info))
+    info.update({"accepted": True, "reason": "refined", "points": int(len(sel))})
+    return new, points, info
