@@ -198,21 +198,15 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
             "clips": len(rows),
         }
         # the structure-from-motion clips, before and after the refinement on the tracks
-        sfm = [r for r in rows if f"masks_{label}_track_ba" in r]
-        pairs = [
-            (r[f"masks_{label}"][k], r[f"masks_{label}_track_ba"][k])
-            for r in sfm
-            for k in ("rot_err_deg_median", "tdir_err_deg_median")
-        ]
-        summary[f"masks_{label}_track_ba"] = {
+        runs = (f"masks_{label}", f"masks_{label}_track_ba")
+        sfm = [r for r in rows if runs[1] in r]
+        summary[runs[1]] = {
             "clips": len(sfm),
-            "accepted": int(sum(r[f"masks_{label}_track_ba"]["accepted"] for r in sfm)),
-            "rot_err_deg_median": [
-                float(np.median([p[i] for p in pairs[0::2]])) if sfm else None for i in (0, 1)
-            ],
-            "tdir_err_deg_median": [
-                float(np.nanmedian([p[i] for p in pairs[1::2]])) if sfm else None for i in (0, 1)
-            ],
+            "accepted": int(sum(r[runs[1]]["accepted"] for r in sfm)),
+            **{
+                key: [float(np.nanmedian([r[run][key] for r in sfm])) if sfm else None for run in runs]
+                for key in ("rot_err_deg_median", "tdir_err_deg_median")
+            },
         }
     for key in ("track_epe_px", "depth_abs_rel", "depth_abs_rel_est_cameras"):
         vals = [r[key] for r in rows if r.get(key) is not None and np.isfinite(r[key])]

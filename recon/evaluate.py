@@ -100,6 +100,15 @@ def depth_abs_rel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = N
     return float(np.mean(np.abs(s * p - g) / g))
 
 
+def rotation_differences_deg(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """[N] degrees between the rotations relative to frame 0 (R_i R_0^T) of two pose sets
+    [N, 4, 4] cam_from_world, which removes the arbitrary world frame of either."""
+    Ra, Rb = T_a[:, :3, :3], T_b[:, :3, :3]
+    d = np.einsum("nij,nkj->nik", Ra @ Ra[0].T, Rb @ Rb[0].T)  # rel_a rel_b^T
+    cos = np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
 def camera_errors(pred, gt) -> dict[str, float]:
     """Rotation, focal-length and translation-direction errors of estimated cameras.
 
@@ -111,12 +120,7 @@ def camera_errors(pred, gt) -> dict[str, float]:
     """
     if len(pred) != len(gt):
         raise ValueError(f"camera_errors: {len(pred)} estimated vs {len(gt)} ground-truth cameras")
-    Rp, Rg = pred.T_cam_world[:, :3, :3], gt.T_cam_world[:, :3, :3]
-    rel_p = Rp @ Rp[0].T
-    rel_g = Rg @ Rg[0].T
-    d = np.einsum("nij,nkj->nik", rel_p, rel_g)  # rel_p rel_g^T
-    cos = np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    rot = np.degrees(np.arccos(cos))
+    rot = rotation_differences_deg(pred.T_cam_world, gt.T_cam_world)
     fp = pred.K[:, [0, 1], [0, 1]].mean(1) * (gt.width / pred.width)
     fg = gt.K[:, [0, 1], [0, 1]].mean(1)
     focal = np.abs(fp - fg) / fg

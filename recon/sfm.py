@@ -33,8 +33,8 @@ stages use ``K`` only), unregistered frames get interpolated poses, and the worl
 first camera with the median point depth scaled to 1. Given the dense tracks, the poses of a
 structure-from-motion path are then refined on them (``recon.track_ba``: a robust bundle
 adjustment over far more points than the SIFT matches), and the sparse points become the refined
-track points. ``Cameras.info`` records the path taken,
-why, every attempt with its checks, and which frames were interpolated.
+track points. ``Cameras.info`` records the path taken, why, every attempt with its checks, and
+which frames were interpolated.
 
 Other backends (e.g. a learned pose/depth model) plug in through ``register_backend``.
 """
@@ -62,7 +62,7 @@ from recon.pose_checks import (
     static_consistency,
 )
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
-from recon.track_ba import TrackBAConfig
+from recon.track_ba import TrackBAConfig, refine_with_tracks
 from recon.types import Cameras, SparsePoints, Tracks, Video
 
 PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
@@ -171,8 +171,6 @@ def estimate_cameras(
             f"for {n} frames of {video.width}x{video.height}"
         )
     if tracks is not None and cfg.track_ba.enabled and cams.info.get("path") in SFM_PATHS:
-        from recon.track_ba import refine_with_tracks
-
         refined, refined_pts, ba_info = refine_with_tracks(
             cams, tracks, video.frames, masks, cfg.track_ba
         )

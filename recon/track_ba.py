@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from recon.evaluate import rotation_differences_deg
 from recon.types import Cameras, SparsePoints, Tracks
 
 
@@ -61,14 +62,6 @@ def _project(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     y = np.einsum("nij,kj->nki", P, Xh)
     z = y[..., 2]
     return y[..., :2] / np.where(np.abs(z) < 1e-12, 1e-12, z)[..., None], z
-
-
-def _relative_rotation_change(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """Per frame, degrees between the rotations relative to frame 0 of two pose sets [N, 4, 4]."""
-    Ra, Rb = T_a[:, :3, :3], T_b[:, :3, :3]
-    d = np.einsum("nij,nkj->nik", Ra @ Ra[0].T, Rb @ Rb[0].T)
-    cos = np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
 
 
 def _points(rec, pids: list[int]) -> np.ndarray:
@@ -203,7 +196,7 @@ def refine_with_tracks(
     proj, z = _project(K @ T_new[:, :3, :], X_new)
     err_new = np.linalg.norm(proj - xy[:, keep], axis=-1)
     after = float(np.median(err_new[vis_k]))
-    change = _relative_rotation_change(T, T_new)
+    change = rotation_differences_deg(T, T_new)
     info.update(
         {
             "median_error_px": [round(before, 4), round(after, 4)],

@@ -39,8 +39,7 @@ def _scene(cams, n_static=1500, n_dynamic=200, seed=0):
     xy_d = start[None] + np.arange(n)[:, None, None] * vel[None]
     xy = np.concatenate([xy_s, xy_d], 1) + rng.normal(0, 0.1, (n, n_static + n_dynamic, 2))
     vis = (xy[..., 0] > 0) & (xy[..., 0] < W) & (xy[..., 1] > 0) & (xy[..., 1] < H)
-    dynamic = np.r_[np.zeros(n_static, bool), np.ones(n_dynamic, bool)]
-    return Tracks(xy.astype(np.float32), vis), dynamic
+    return Tracks(xy.astype(np.float32), vis)
 
 
 def _bas_relief(cams, factor=0.94):
@@ -57,7 +56,7 @@ def _bas_relief(cams, factor=0.94):
 
 def test_refinement_recovers_rotations_despite_moving_tracks():
     gt = _orbit()
-    tracks, _ = _scene(gt)
+    tracks = _scene(gt)
     bad = _bas_relief(gt)
     err_bad = camera_errors(bad, gt)["rot_err_deg_max"]
     assert err_bad > 0.3
@@ -77,7 +76,7 @@ def test_refinement_recovers_rotations_despite_moving_tracks():
 
 def test_refinement_keeps_the_cameras_when_it_would_move_them_too_far():
     gt = _orbit()
-    tracks, _ = _scene(gt)
+    tracks = _scene(gt)
     bad = _bas_relief(gt)
     new, pts, info = refine_with_tracks(
         bad, tracks, cfg=TrackBAConfig(max_tracks=500, max_rotation_change_deg=0.01)
@@ -88,13 +87,13 @@ def test_refinement_keeps_the_cameras_when_it_would_move_them_too_far():
 
 def test_too_few_tracks_and_masked_tracks():
     gt = _orbit()
-    tracks, dynamic = _scene(gt, n_static=30, n_dynamic=0)
+    tracks = _scene(gt, n_static=30, n_dynamic=0)
     new, pts, info = refine_with_tracks(gt, tracks)
     assert new is gt and pts is None and "too few tracks" in info["reason"]
     with pytest.raises(ValueError, match="tracks for"):
         refine_with_tracks(_orbit(n=5), tracks)
     # tracks that cross a known dynamic pixel are not used
-    tracks, dynamic = _scene(gt, n_static=300, n_dynamic=100)
+    tracks = _scene(gt, n_static=300, n_dynamic=100)
     masks = np.zeros((N, H, W), bool)
     masks[:, :, : W // 2] = True
     ids = select_tracks(tracks, masks, TrackBAConfig(mask_dilate_px=0))
@@ -113,7 +112,7 @@ class _BasReliefBackend:
 def test_estimate_cameras_refines_sfm_paths_given_tracks():
     register_backend("test-bas-relief", _BasReliefBackend)
     video = Video(np.zeros((N, H, W, 3), np.uint8), [f"{i:05d}.png" for i in range(N)])
-    tracks, _ = _scene(_orbit())
+    tracks = _scene(_orbit())
     cfg = CameraConfig(backend="test-bas-relief", track_ba=TrackBAConfig(max_tracks=800))
     plain, pts0 = estimate_cameras(video, cfg)
     refined, pts = estimate_cameras(video, cfg, tracks=tracks)
