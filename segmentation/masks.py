@@ -58,6 +58,15 @@ class SegmentationConfig:
     temporal_vote: bool = False
     vote_radius: int = 4  # frames on each side
     vote_share: float = 0.5  # share of the frames reached along the flow that must be dynamic
+    # propagation along the tracks (propagate_along_tracks): a point of the scene is static or
+    # dynamic for the whole clip, so a track that lies in the coarse mask in at least
+    # propagate_share of its visible frames is dynamic in all of them; its positions join the
+    # seeds of the refinement. Catches an object that the classifier sees moving in some windows
+    # only (the demo's ellipsoid), but spreads false positives just as well: worse masks and
+    # reconstructions on DAVIS (README, Propagation along the tracks); off by default
+    propagate: bool = False
+    propagate_share: float = 0.4
+    propagate_min_frames: int = 6  # tracks visible in fewer frames are not propagated
 
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
@@ -270,10 +279,51 @@ def segment_video(
     coarse = coarse_masks(windows, probs, frames, cfg)
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)
+    if cfg.propagate:
+        seeds = seeds | propagate_along_tracks(seeds, tracks, frames, cfg)
     final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)
     if cfg.temporal_vote:
         final = temporal_vote(final, frames, cfg.vote_radius, cfg.vote_share)
     return Masks(coarse=coarse, final=final)
+
+
+def propagate_along_tracks(
+    masks: np.ndarray,  # [N, H, W] bool dynamic masks at the tracks' resolution
+    tracks: Tracks,
+    frames: np.ndarray,  # [N, H, W, 3] uint8, guides the splat
+    cfg: SegmentationConfig | None = None,
+) -> np.ndarray:
+    """Pixels [N, H, W] bool of the tracks that lie in ``masks`` in at least ``cfg.propagate_share``
+    of their visible frames (tracks visible in at least ``cfg.propagate_min_frames`` frames).
+
+    Each such track is dynamic at all its positions; the flagged and unflagged tracks are splatted
+    as the coarse masks are (edge-aware, the width following the track spacing) and pixels where
+    flagged tracks are the majority are returned.
+    """
+    cfg = cfg or SegmentationConfig()
+    n, h, w = masks.shape
+    if tracks.xy.shape[0] != n or frames.shape[:3] != masks.shape:
+        raise ValueError(f"propagate_along_tracks: masks {masks.shape}, tracks {tracks.xy.shape[:2]} and frames {frames.shape} disagree")
+    vis = tracks.visible
+    life = vis.sum(0)
+    keep = np.flatnonzero(life >= max(1, cfg.propagate_min_frames))
+    if len(keep) < 2 or not masks.any():
+        return np.zeros(masks.shape, bool)
+    xy = tracks.xy[:, keep]
+    v = vis[:, keep]
+    u_ = np.clip(np.floor(np.nan_to_num(xy[..., 0])).astype(int), 0, w - 1)
+    v_ = np.clip(np.floor(np.nan_to_num(xy[..., 1])).astype(int), 0, h - 1)
+    inside = (masks[np.arange(n)[:, None], v_, u_] & v).sum(0)
+    flagged = (inside >= cfg.propagate_share * life[keep]).astype(np.float32)
+    if not flagged.any():
+        return np.zeros(masks.shape, bool)
+    wf = WindowFeatures(np.arange(n), 0, keep, np.transpose(xy, (1, 0, 2)), v.T, np.zeros((len(keep), n, 0), np.float32), np.zeros((len(keep), 0), np.float32))
+    prob = coarse_probabilities(
+        [wf], [flagged], n, h, w,
+        sigma=cfg.splat_sigma * track_spacing(Tracks(xy, v)),
+        min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
+    )
+    return prob > 0.5
 
 
 def temporal_vote(

@@ -11,6 +11,7 @@ from segmentation.masks import (
     classify_windows,
     coarse_probabilities,
     load_classifier,
+    propagate_along_tracks,
     save_classifier,
     segment_video,
     temporal_vote,
@@ -192,3 +193,63 @@ def test_temporal_vote_fills_a_lost_frame_and_drops_a_lone_blob():
     assert np.array_equal(temporal_vote(masks[:1], frames[:1]), masks[:1])
     with pytest.raises(ValueError, match="disagree"):
         temporal_vote(masks, frames[:3])
+
+
+def _square_tracks(n, size=16, speed=3, step=2):
+    """Tracks on a grid over the moving square of _moving_square_clip and over the background."""
+    ys, xs = np.mgrid[1:60:step, 1:80:step]
+    bg = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32)
+    fy, fx = np.mgrid[1:size:step, 1:size:step]
+    fg0 = np.stack([fx.ravel() + 10, fy.ravel() + 20], -1).astype(np.float32)
+    xy = np.concatenate([np.repeat(bg[None], n, 0), np.stack([fg0 + [speed * t, 0] for t in range(n)])], 1)
+    vis = np.ones(xy.shape[:2], bool)
+    # background tracks under the square are hidden in that frame
+    inside = (xy[:, : len(bg), 0] >= 10 + speed * np.arange(n)[:, None]) & (xy[:, : len(bg), 0] < 10 + size + speed * np.arange(n)[:, None])
+    inside &= (xy[:, : len(bg), 1] >= 20) & (xy[:, : len(bg), 1] < 20 + size)
+    vis[:, : len(bg)] &= ~inside
+    return Tracks(xy, vis), len(bg)
+
+
+def test_propagation_along_tracks_spreads_an_object_seen_moving_in_part_of_the_clip():
+    frames, truth = _moving_square_clip()
+    n = len(frames)
+    tracks, nbg = _square_tracks(n)
+    masks = truth.copy()
+    masks[5:] = False  # the classifier saw the square moving in the first five frames only
+    masks[2, 45:55, 5:15] = True  # and a background blob in one frame
+    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
+    out = propagate_along_tracks(masks, tracks, frames, cfg)
+    assert all(_iou(out[t], truth[t]) > 0.7 for t in range(5, n))
+    assert not out[2, 45:55, 5:15].any()  # a blob in one frame of nine stays out
+    # a share above what the masks hold (5 of 9 frames) spreads nothing
+    assert not propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_share=0.6)).any()
+    # tracks shorter than propagate_min_frames are left alone
+    assert not propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_min_frames=10)).any()
+    assert not propagate_along_tracks(np.zeros_like(masks), tracks, frames, cfg).any()
+    with pytest.raises(ValueError, match="disagree"):
+        propagate_along_tracks(masks[:3], tracks, frames[:3], cfg)
+
+
+def test_segment_video_seeds_the_refinement_with_the_propagated_pixels(scene, monkeypatch):
+    import segmentation.masks as masks_mod
+
+    tracks, cams, depth, _ = scene(n=8)
+    frames = np.random.default_rng(1).integers(0, 255, (8, cams.height, cams.width, 3), dtype=np.uint8)
+    video = Video(frames, [f"{i}" for i in range(8)])
+    torch.manual_seed(0)
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    calls = []
+
+    def spy(seeds, tr, fr, cfg):
+        calls.append(seeds.copy())
+        out = np.zeros_like(seeds)
+        out[:, 2:6, 3:9] = True
+        return out
+
+    monkeypatch.setattr(masks_mod, "propagate_along_tracks", spy)
+    cfg = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
+    off = segment_video(video, tracks, cams, depth, cfg, model=model)
+    assert not calls  # off by default
+    on = segment_video(video, tracks, cams, depth, dataclasses.replace(cfg, propagate=True), model=model)
+    assert len(calls) == 1 and np.array_equal(calls[0], off.coarse > cfg.threshold)  # from the coarse mask
+    assert on.final[:, 2:6, 3:9].all() and np.array_equal(on.coarse, off.coarse)
