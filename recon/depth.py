@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from recon.morphology import dilate_masks
 from recon.tracks import (
     FlowConfig,
     check_frames,
@@ -326,8 +327,7 @@ def estimate_depth(
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
     grown = None
     if masks is not None:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.mask_margin + 1,) * 2)
-        grown = np.stack([cv2.dilate(m.astype(np.uint8), kernel) for m in masks])
+        grown = dilate_masks(masks, cfg.mask_margin).astype(np.uint8)
     flow_src = _Flows(gray, cfg.flow, flows)
     depth = np.zeros((n, h, w), np.float32)
     rel = np.full((n, h, w), np.inf, np.float32)

@@ -54,6 +54,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from recon.colmap_io import points_from_reconstruction
+from recon.morphology import dilate_masks
 from recon.pose_checks import (
     StaticCheckConfig,
     border_band,
@@ -593,19 +594,12 @@ class ColmapBackend:
             p.mkdir(parents=True, exist_ok=True)
         if db.exists():
             db.unlink()
-        kernel = np.ones((2 * cfg.mask_dilate_px + 1,) * 2, np.uint8)
+        grown = None if masks is None else dilate_masks(masks, cfg.mask_dilate_px, "square")
         for i, frame in enumerate(video.frames):
             name = f"{i:05d}.png"
             cv2.imwrite(str(img_dir / name), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-            if masks is not None:
-                dyn = (
-                    cv2.dilate(masks[i].astype(np.uint8), kernel)
-                    if cfg.mask_dilate_px
-                    else masks[i].astype(np.uint8)
-                )
-                cv2.imwrite(
-                    str(mask_dir / f"{name}.png"), np.where(dyn > 0, 0, 255).astype(np.uint8)
-                )
+            if grown is not None:
+                cv2.imwrite(str(mask_dir / f"{name}.png"), np.where(grown[i], 0, 255).astype(np.uint8))
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = cfg.camera_model
         if masks is not None:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from recon.evaluate import rotation_differences_deg
+from recon.morphology import dilate_masks
 from recon.types import Cameras, SparsePoints, Tracks
 
 
@@ -80,12 +81,7 @@ def select_tracks(
     vis = tracks.visible
     ok = vis.sum(0) >= cfg.min_length
     if masks is not None:
-        import cv2
-
-        dyn = np.asarray(masks, bool)
-        if cfg.mask_dilate_px > 0:
-            k = np.ones((2 * cfg.mask_dilate_px + 1,) * 2, np.uint8)
-            dyn = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in dyn])
+        dyn = dilate_masks(masks, cfg.mask_dilate_px, "square")
         n, h, w = dyn.shape
         xy = np.nan_to_num(tracks.xy)
         u = np.clip(xy[..., 0].astype(int), 0, w - 1)

@@ -29,6 +29,7 @@ import torch
 
 from recon.depth import DepthConfig, estimate_depth
 from recon.io import SceneConfig, load_scene
+from recon.morphology import dilate_masks
 from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
@@ -125,13 +126,6 @@ def _resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.nda
     if a.shape[2] == width and a.shape[1] == height:
         return a
     return np.stack([cv2.resize(x, (width, height), interpolation=interp) for x in a])
-
-
-def _dilate(masks: np.ndarray, px: int) -> np.ndarray:
-    if px <= 0:
-        return masks
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    return np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in masks])
 
 
 def stage_config(cfg: Any) -> dict:
@@ -407,7 +401,7 @@ class Pipeline:
             W, H = self._train_size(video)
             cams = cameras.scaled(W, H)
             frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA)
-            dyn = _dilate(
+            dyn = dilate_masks(
                 _resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0,
                 sc.mask_dilate_px,
             )
