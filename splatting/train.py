@@ -54,6 +54,11 @@ class TrainConfig:
     seed: int = 0  # in the pipeline, added to the top-level seed (which also draws the demo scene)
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
+    # after training, remove the Gaussians that put less than this share of their rendered weight
+    # on trained pixels (weight > 0.5) and the rest on masked ones (masked_contributions): a ghost
+    # of a moving object painted in by the SSIM windows or by pixels a mask missed now and then,
+    # which no loss removes where the object is masked. 0 = off (measured in README.md)
+    prune_masked_share: float = 0.0
     densify: strategy.DensifyConfig = field(default_factory=strategy.DensifyConfig)
 
 
@@ -98,6 +103,7 @@ class TrainResult:
     seconds: float  # wall time of the whole training, across resumes
     cpu_seconds: float  # process CPU time of the whole training, across resumes
     resumed_from: int = 0  # step of the checkpoint this call resumed from (0 = a fresh start)
+    pruned_masked: int = 0  # Gaussians removed after training by cfg.prune_masked_share
 
 
 def se3_exp(xi: Tensor) -> Tensor:
@@ -193,6 +199,32 @@ def _make_optimizers(
         if lr > 0 and params[name].numel() > 0:
             opts[name] = torch.optim.Adam([params[name]], lr=lr, eps=1e-15)
     return opts
+
+
+def masked_contributions(
+    params: Params, T_cam_world: Tensor, K: Tensor, trained: Tensor, width: int, height: int
+) -> tuple[Tensor, Tensor]:
+    """Per Gaussian [N], its rendered weight (staticness x alpha x transmittance, summed over the
+    pixels of all views) on the pixels where ``trained`` [V, H, W] bool is true, and on the others:
+    the gradients of the two masked sums of a render whose colours are per-Gaussian probes."""
+    act = activate({k: v.detach() for k, v in params.items()})
+    n = act.means.shape[0]
+    on = torch.zeros(n, dtype=act.means.dtype, device=act.means.device)
+    off = torch.zeros_like(on)
+    with torch.enable_grad():
+        for v in range(len(K)):
+            a = torch.ones_like(on, requires_grad=True)
+            b = torch.ones_like(on, requires_grad=True)
+            probe = torch.stack([a, b, torch.zeros_like(on)], 1)
+            out = rasterize(
+                act.means, act.quats, act.scales, act.opacities, probe, act.staticness,
+                T_cam_world[v], K[v], width, height,
+            )
+            m = trained[v].to(out.color.dtype)
+            ((out.color[..., 0] * m).sum() + (out.color[..., 1] * (1 - m)).sum()).backward()
+            on += a.grad
+            off += b.grad
+    return on, off
 
 
 def train(
@@ -340,7 +372,16 @@ def train(
             callback(step, params)
     bar.close()
     if ckpt is not None:
-        save(cfg.iterations)
+        save(cfg.iterations)  # before the pruning, which a resumed call then repeats exactly
+    pruned = 0
+    if cfg.prune_masked_share > 0 and weights is not None:
+        with torch.no_grad():
+            Ts = torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] if cfg.pose_refine else T0[i] for i in range(V)])
+        trained, masked = masked_contributions(params, Ts, K_all, weights > 0.5, W, H)
+        ghost = (masked > 0) & (trained < cfg.prune_masked_share * (trained + masked))
+        if bool(ghost.any()) and not bool(ghost.all()):
+            params = {k: v.detach()[~ghost] for k, v in params.items()}
+            pruned = int(ghost.sum())
     with torch.no_grad():
         T_final = (
             torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] for i in range(V)])
@@ -355,4 +396,5 @@ def train(
         seconds=wall,
         cpu_seconds=cpu,
         resumed_from=start_step,
+        pruned_masked=pruned,
     )

@@ -459,6 +459,7 @@ class Pipeline:
                 "train_wall_s": round(res.seconds, 2),
                 "train_cpu_s": round(res.cpu_seconds, 2),
                 "resumed_from_step": res.resumed_from,
+                "pruned_masked": res.pruned_masked,
             }
 
         self.runner.run("splat", fp, [path], run)
