@@ -373,21 +373,19 @@ def train(
     bar.close()
     if ckpt is not None:
         save(cfg.iterations)  # before the pruning, which a resumed call then repeats exactly
-    pruned = 0
-    if cfg.prune_masked_share > 0 and weights is not None:
-        with torch.no_grad():
-            Ts = torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] if cfg.pose_refine else T0[i] for i in range(V)])
-        trained, masked = masked_contributions(params, Ts, K_all, weights > 0.5, W, H)
-        ghost = (masked > 0) & (trained < cfg.prune_masked_share * (trained + masked))
-        if bool(ghost.any()) and not bool(ghost.all()):
-            params = {k: v.detach()[~ghost] for k, v in params.items()}
-            pruned = int(ghost.sum())
     with torch.no_grad():
         T_final = (
             torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] for i in range(V)])
             if cfg.pose_refine
             else T0
         )
+    pruned = 0
+    if cfg.prune_masked_share > 0 and weights is not None:
+        trained, masked = masked_contributions(params, T_final, K_all, weights > 0.5, W, H)
+        ghost = (masked > 0) & (trained < cfg.prune_masked_share * (trained + masked))
+        if bool(ghost.any()) and not bool(ghost.all()):
+            params = {k: v.detach()[~ghost] for k, v in params.items()}
+            pruned = int(ghost.sum())
     wall, cpu = elapsed()
     return TrainResult(
         params={k: v.detach() for k, v in params.items()},
