@@ -27,6 +27,7 @@ import numpy as np
 
 from recon.evaluate import rotation_differences_deg
 from recon.morphology import dilate_masks
+from recon.tracks import masks_at_tracks
 from recon.types import Cameras, SparsePoints, Tracks
 
 
@@ -82,12 +83,7 @@ def select_tracks(
     ok = vis.sum(0) >= cfg.min_length
     if masks is not None:
         dyn = dilate_masks(masks, cfg.mask_dilate_px, "square")
-        n, h, w = dyn.shape
-        xy = np.nan_to_num(tracks.xy)
-        u = np.clip(xy[..., 0].astype(int), 0, w - 1)
-        v = np.clip(xy[..., 1].astype(int), 0, h - 1)
-        hit = dyn[np.arange(n)[:, None], v, u] & vis
-        ok &= ~hit.any(0)
+        ok &= ~masks_at_tracks(dyn, tracks.xy, vis).any(0)
     ids = np.flatnonzero(ok)
     if len(ids) > cfg.max_tracks:
         rng = np.random.default_rng(cfg.seed)

@@ -128,6 +128,16 @@ def compute_flow(
     return fresh.calc(ga, gb, np.array(init, dtype=np.float32, order="C"))
 
 
+def masks_at_tracks(masks: np.ndarray, xy: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """[N, K] bool: ``masks`` [N, H, W] at the pixel of each track position ``xy`` [N, K, 2] (NaN
+    outside a track's life; positions clamped into the image), False where not ``visible`` [N, K]."""
+    n, h, w = masks.shape
+    p = np.nan_to_num(xy)
+    u = np.clip(np.floor(p[..., 0]).astype(int), 0, w - 1)
+    v = np.clip(np.floor(p[..., 1]).astype(int), 0, h - 1)
+    return masks[np.arange(n)[:, None], v, u] & visible
+
+
 def sample_flow(flow: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear flow at continuous points xy [K, 2] (pixel centres at +0.5). Returns [K, 2]."""
     if len(xy) == 0:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from recon.tracks import masks_at_tracks
 from recon.types import Cameras, Depth, Masks, Tracks, Video
 from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
 from segmentation.features import FeatureConfig, WindowFeatures, video_features
@@ -311,9 +312,7 @@ def propagate_along_tracks(
         return np.zeros(masks.shape, bool)
     xy = tracks.xy[:, keep]
     v = vis[:, keep]
-    u_ = np.clip(np.floor(np.nan_to_num(xy[..., 0])).astype(int), 0, w - 1)
-    v_ = np.clip(np.floor(np.nan_to_num(xy[..., 1])).astype(int), 0, h - 1)
-    inside = (masks[np.arange(n)[:, None], v_, u_] & v).sum(0)
+    inside = masks_at_tracks(masks, xy, v).sum(0)
     flagged = (inside >= cfg.propagate_share * life[keep]).astype(np.float32)
     if not flagged.any():
         return np.zeros(masks.shape, bool)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from recon.tracks import masks_at_tracks
 from recon.types import Cameras, Depth, Tracks
 from segmentation.features import FeatureConfig, WindowFeatures, window_features
 
@@ -191,12 +192,8 @@ def noisy_tracks(
 
 def _mask_labels(tracks: Tracks, masks: np.ndarray, frames: np.ndarray) -> np.ndarray:
     """Majority of the GT mask at a track's visible positions in ``frames`` -> [K] bool."""
-    n, h, w = masks.shape
     vis = tracks.visible[frames]
-    xy = np.nan_to_num(tracks.xy[frames])  # positions outside a track's life are NaN
-    u = np.clip(np.floor(xy[..., 0]).astype(int), 0, w - 1)
-    v = np.clip(np.floor(xy[..., 1]).astype(int), 0, h - 1)
-    lab = masks[frames[:, None], v, u] & vis
+    lab = masks_at_tracks(masks[frames], tracks.xy[frames], vis)
     return lab.sum(0) * 2 > np.maximum(vis.sum(0), 1)
 
 
