@@ -68,6 +68,10 @@ class SegmentationConfig:
     propagate: bool = False
     propagate_share: float = 0.4
     propagate_min_frames: int = 6  # tracks visible in fewer frames are not propagated
+    # a flagged track is dynamic only in the frames where its pixel's Lab colour lies within this
+    # distance of its median colour inside the mask (a track that drifts off the object, or a
+    # background track under a loose mask, keeps its other frames static); None = all its frames
+    propagate_colour_tol: float | None = 15.0
 
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
@@ -297,9 +301,11 @@ def propagate_along_tracks(
     """Pixels [N, H, W] bool of the tracks that lie in ``masks`` in at least ``cfg.propagate_share``
     of their visible frames (tracks visible in at least ``cfg.propagate_min_frames`` frames).
 
-    Each such track is dynamic at all its positions; the flagged and unflagged tracks are splatted
-    as the coarse masks are (edge-aware, the width following the track spacing) and pixels where
-    flagged tracks are the majority are returned.
+    Each such track is dynamic at its positions inside ``masks`` and, with
+    ``cfg.propagate_colour_tol``, at those of its other positions whose colour matches its colour
+    inside them (all of them without); the dynamic and the other track positions are splatted as
+    the coarse masks are (edge-aware, the width following the track spacing) and pixels where
+    dynamic positions are the majority are returned.
     """
     cfg = cfg or SegmentationConfig()
     n, h, w = masks.shape
@@ -312,17 +318,43 @@ def propagate_along_tracks(
         return np.zeros(masks.shape, bool)
     xy = tracks.xy[:, keep]
     v = vis[:, keep]
-    inside = masks_at_tracks(masks, xy, v).sum(0)
-    flagged = (inside >= cfg.propagate_share * life[keep]).astype(np.float32)
+    inside = masks_at_tracks(masks, xy, v)
+    flagged = inside.sum(0) >= cfg.propagate_share * life[keep]
     if not flagged.any():
         return np.zeros(masks.shape, bool)
-    wf = WindowFeatures(np.arange(n), 0, keep, np.transpose(xy, (1, 0, 2)), v.T, np.zeros((len(keep), n, 0), np.float32), np.zeros((len(keep), 0), np.float32))
+    dynamic = v & flagged[None]
+    if cfg.propagate_colour_tol is not None:
+        dynamic &= inside | (_colour_distance_to_masked(frames, xy, inside, flagged) <= cfg.propagate_colour_tol)
+    # each track twice: its dynamic positions with probability 1, its other positions with 0
+    k = len(keep)
+    both_xy = np.transpose(np.concatenate([xy, xy], 1), (1, 0, 2))
+    both_vis = np.concatenate([dynamic, v & ~dynamic], 1).T
+    wf = WindowFeatures(np.arange(n), 0, np.r_[keep, keep], both_xy, both_vis, np.zeros((2 * k, n, 0), np.float32), np.zeros((2 * k, 0), np.float32))
     prob = coarse_probabilities(
-        [wf], [flagged], n, h, w,
+        [wf], [np.r_[np.ones(k), np.zeros(k)].astype(np.float32)], n, h, w,
         sigma=cfg.splat_sigma * track_spacing(Tracks(xy, v)),
         min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
     )
     return prob > 0.5
+
+
+def _colour_distance_to_masked(frames: np.ndarray, xy: np.ndarray, inside: np.ndarray, flagged: np.ndarray) -> np.ndarray:
+    """[N, K] Lab distance of each track position's pixel to the track's median colour over its
+    positions ``inside`` the mask, for the ``flagged`` tracks (inf elsewhere)."""
+    n, h, w = frames.shape[:3]
+    p = np.nan_to_num(xy)
+    u = np.clip(np.floor(p[..., 0]).astype(int), 0, w - 1)
+    v = np.clip(np.floor(p[..., 1]).astype(int), 0, h - 1)
+    out = np.full(xy.shape[:2], np.inf, np.float32)
+    ks = np.flatnonzero(flagged & inside.any(0))
+    if len(ks) == 0:
+        return out
+    lab = np.stack([lab_image(f) for f in frames])
+    col = lab[np.arange(n)[:, None], v[:, ks], u[:, ks]]  # [N, F, 3]
+    ins = inside[:, ks]
+    ref = np.nanmedian(np.where(ins[..., None], col, np.nan), axis=0)  # [F, 3]
+    out[:, ks] = np.linalg.norm(col - ref[None], axis=2)
+    return out
 
 
 def temporal_vote(

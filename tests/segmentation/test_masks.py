@@ -230,6 +230,31 @@ def test_propagation_along_tracks_spreads_an_object_seen_moving_in_part_of_the_c
         propagate_along_tracks(masks[:3], tracks, frames[:3], cfg)
 
 
+def test_propagation_leaves_out_the_frames_where_a_track_has_drifted_off_the_object():
+    frames, truth = _moving_square_clip()
+    n = len(frames)
+    frames[:, 42:56, 58:74] = (30, 60, 200)  # a flat blue patch of background, away from the square
+    tracks, nbg = _square_tracks(n)
+    bg = tracks.xy[0, :nbg]
+    off_patch = ~((bg[:, 0] >= 56) & (bg[:, 0] < 76) & (bg[:, 1] >= 40) & (bg[:, 1] < 58))
+    keep = np.r_[np.flatnonzero(off_patch), np.arange(nbg, tracks.xy.shape[1])]
+    # tracks that follow the square for five frames, then stick to the patch (flow drifting off it)
+    py, px = np.mgrid[43:55:2, 59:73:2]
+    patch = np.stack([px.ravel(), py.ravel()], -1).astype(np.float32)
+    on_square = patch - [47, 21]  # x 12-24, y 22-32 in the square's first frame
+    drift = np.stack([on_square + [3 * t, 0] if t < 5 else patch for t in range(n)])
+    xy = np.concatenate([tracks.xy[:, keep], drift], 1)
+    vis = np.concatenate([tracks.visible[:, keep], np.ones(drift.shape[:2], bool)], 1)
+    masks = truth.copy()
+    masks[5:] = False
+    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
+    gated = propagate_along_tracks(masks, Tracks(xy, vis), frames, cfg)
+    ungated = propagate_along_tracks(masks, Tracks(xy, vis), frames, dataclasses.replace(cfg, propagate_colour_tol=None))
+    assert ungated[5:, 44:54, 60:72].all()  # without the colour check the patch turns dynamic
+    assert not gated[5:, 42:56, 58:74].any()  # its colour is not the square's: it stays static
+    assert all(_iou(gated[t], truth[t]) > 0.7 for t in range(5, n))  # the square still spreads
+
+
 def test_segment_video_seeds_the_refinement_with_the_propagated_pixels(scene, monkeypatch):
     import segmentation.masks as masks_mod
 
