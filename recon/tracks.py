@@ -132,10 +132,17 @@ def masks_at_tracks(masks: np.ndarray, xy: np.ndarray, visible: np.ndarray) -> n
     """[N, K] bool: ``masks`` [N, H, W] at the pixel of each track position ``xy`` [N, K, 2] (NaN
     outside a track's life; positions clamped into the image), False where not ``visible`` [N, K]."""
     n, h, w = masks.shape
-    p = np.nan_to_num(xy)
-    u = np.clip(np.floor(p[..., 0]).astype(int), 0, w - 1)
-    v = np.clip(np.floor(p[..., 1]).astype(int), 0, h - 1)
+    u, v = pixels_at_tracks(xy, w, h)
     return masks[np.arange(n)[:, None], v, u] & visible
+
+
+def pixels_at_tracks(xy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer pixel columns and rows (u, v) under track positions ``xy`` [..., 2] (NaN read as 0,
+    clamped into the image)."""
+    p = np.nan_to_num(xy)
+    u = np.clip(np.floor(p[..., 0]).astype(int), 0, width - 1)
+    v = np.clip(np.floor(p[..., 1]).astype(int), 0, height - 1)
+    return u, v
 
 
 def sample_flow(flow: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from recon.tracks import masks_at_tracks
+from recon.tracks import masks_at_tracks, pixels_at_tracks
 from recon.types import Cameras, Depth, Masks, Tracks, Video
 from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
 from segmentation.features import FeatureConfig, WindowFeatures, video_features
@@ -342,9 +342,7 @@ def _colour_distance_to_masked(frames: np.ndarray, xy: np.ndarray, inside: np.nd
     """[N, K] Lab distance of each track position's pixel to the track's median colour over its
     positions ``inside`` the mask, for the ``flagged`` tracks (inf elsewhere)."""
     n, h, w = frames.shape[:3]
-    p = np.nan_to_num(xy)
-    u = np.clip(np.floor(p[..., 0]).astype(int), 0, w - 1)
-    v = np.clip(np.floor(p[..., 1]).astype(int), 0, h - 1)
+    u, v = pixels_at_tracks(xy, w, h)
     out = np.full(xy.shape[:2], np.inf, np.float32)
     ks = np.flatnonzero(flagged & inside.any(0))
     if len(ks) == 0:
