@@ -67,9 +67,9 @@ def test_weighted_ssim_term_ignores_zero_weight_pixels_inside_windows():
     w = torch.ones(24, 24)
     w[:6] = 0
     loss = photometric_loss(a, b, w, ssim_lambda=1.0, masked_ssim_windows=True)
-    assert float(loss) == pytest.approx(0.0, abs=1e-6)
+    assert loss.item() == pytest.approx(0.0, abs=1e-6)
     # by default the windows of the static rows next to the masked ones do see the difference
-    assert float(photometric_loss(a, b, w, ssim_lambda=1.0)) > 0.01
+    assert photometric_loss(a, b, w, ssim_lambda=1.0).item() > 0.01
     c = (a.detach() + 0.05 * torch.randn(24, 24, 3, generator=g)).requires_grad_(True)
     photometric_loss(c, b, w, ssim_lambda=1.0, masked_ssim_windows=True).backward()
     assert float(c.grad[:6].abs().max()) == 0.0
