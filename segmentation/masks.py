@@ -347,8 +347,7 @@ def _colour_distance_to_masked(frames: np.ndarray, xy: np.ndarray, inside: np.nd
     ks = np.flatnonzero(flagged & inside.any(0))
     if len(ks) == 0:
         return out
-    lab = np.stack([lab_image(f) for f in frames])
-    col = lab[np.arange(n)[:, None], v[:, ks], u[:, ks]]  # [N, F, 3]
+    col = np.stack([lab_image(frames[t])[v[t, ks], u[t, ks]] for t in range(n)])  # [N, F, 3]
     ins = inside[:, ks]
     ref = np.nanmedian(np.where(ins[..., None], col, np.nan), axis=0)  # [F, 3]
     out[:, ks] = np.linalg.norm(col - ref[None], axis=2)
