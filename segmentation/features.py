@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from recon.tracks import pixels_at_tracks
 from recon.types import Cameras, Depth, Tracks
 
 CHANNELS: tuple[str, ...] = (
@@ -164,8 +165,7 @@ def _sample_maps(maps: np.ndarray, xy: np.ndarray, width: int, height: int) -> n
 def _sample_depth(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Nearest depth of [T, H, W] maps at xy [T, K, 2] -> [T, K] (0 = unknown)."""
     t, h, w = depth.shape
-    u = np.clip(np.floor(xy[..., 0]).astype(int), 0, w - 1)
-    v = np.clip(np.floor(xy[..., 1]).astype(int), 0, h - 1)
+    u, v = pixels_at_tracks(xy, w, h)
     return depth[np.arange(t)[:, None], v, u]
 
 

@@ -216,8 +216,7 @@ def coarse_probabilities(
             if not v.any():
                 continue
             xy = wf.xy[v, j]
-            u = np.clip(np.floor(xy[:, 0]).astype(int), 0, width - 1)
-            w = np.clip(np.floor(xy[:, 1]).astype(int), 0, height - 1)
+            u, w = pixels_at_tracks(xy, width, height)
             np.add.at(num[t], (w, u), p[v])
             np.add.at(den[t], (w, u), 1.0)
     ksize = int(2 * round(3 * sigma) + 1)
