@@ -72,6 +72,12 @@ class SegmentationConfig:
     # distance of its median colour inside the mask (a track that drifts off the object, or a
     # background track under a loose mask, keeps its other frames static); None = all its frames
     propagate_colour_tol: float | None = 15.0
+    # co-moving neighbours: a track that is not flagged but keeps its offset to a dynamic track
+    # within this share of max(W, H) over their common frames (at least propagate_min_frames,
+    # the two within twice the track spacing) moves with it and joins the propagated tracks, with
+    # its common frames as the ones inside the mask: new tracks seeded on an object in frames
+    # where the classifier takes it for static reach the frames that only they see; None = off
+    propagate_comotion: float | None = None
 
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
@@ -324,6 +330,16 @@ def propagate_along_tracks(
     dynamic = v & flagged[None]
     if cfg.propagate_colour_tol is not None:
         dynamic &= inside | (_colour_distance_to_masked(frames, xy, inside, flagged) <= cfg.propagate_colour_tol)
+    if cfg.propagate_comotion is not None:
+        # tracks that move with the dynamic ones over their common frames join them, in all their
+        # frames or (colour check) in those whose colour matches theirs over the common frames
+        radius = 2.0 * track_spacing(Tracks(xy, v))
+        common = _comoving(xy, v, dynamic, radius, cfg.propagate_comotion * max(h, w), cfg.propagate_min_frames)
+        linked = common.any(0)
+        extra = v & linked[None]
+        if cfg.propagate_colour_tol is not None:
+            extra &= common | (_colour_distance_to_masked(frames, xy, common, linked) <= cfg.propagate_colour_tol)
+        dynamic |= extra
     # each track twice: its dynamic positions with probability 1, its other positions with 0
     k = len(keep)
     both_xy = np.transpose(np.concatenate([xy, xy], 1), (1, 0, 2))
@@ -335,6 +351,39 @@ def propagate_along_tracks(
         min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
     )
     return prob > 0.5
+
+
+def _comoving(xy: np.ndarray, vis: np.ndarray, dynamic: np.ndarray, radius: float, tol: float, min_common: int) -> np.ndarray:
+    """[N, K] common frames of the tracks with no ``dynamic`` position and a dynamic track they move
+    with: within ``radius`` of it in the middle frame of their life, their offset changes by at
+    most ``tol`` pixels over at least ``min_common`` frames where it is dynamic (all False for the
+    tracks that move with none)."""
+    from scipy.spatial import cKDTree
+
+    n, k = vis.shape
+    out = np.zeros((n, k), bool)
+    life = vis.sum(0)
+    free = np.flatnonzero(~dynamic.any(0) & (life >= min_common))
+    if len(free) == 0 or not dynamic.any():
+        return out
+    cum = np.cumsum(vis[:, free], 0)
+    ref = np.argmax(cum >= (life[free] + 1) // 2, axis=0)  # middle visible frame of each free track
+    for t in range(n):
+        ku = free[ref == t]
+        kd = np.flatnonzero(dynamic[t])
+        if len(ku) == 0 or len(kd) == 0:
+            continue
+        near = cKDTree(xy[t, kd]).query_ball_point(xy[t, ku], radius)
+        a = np.repeat(ku, [len(x) for x in near])
+        if len(a) == 0:
+            continue
+        b = kd[np.concatenate(near).astype(int)]
+        common = vis[:, a] & dynamic[:, b]
+        rel = xy[:, a] - xy[:, b]
+        drift = np.linalg.norm(rel - rel[t][None], axis=-1)
+        good = (common.sum(0) >= min_common) & (np.where(common, drift, 0.0).max(0) <= tol)
+        np.logical_or.at(out.T, a[good], common[:, good].T)
+    return out
 
 
 def _colour_distance_to_masked(frames: np.ndarray, xy: np.ndarray, inside: np.ndarray, flagged: np.ndarray) -> np.ndarray:

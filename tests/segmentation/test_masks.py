@@ -255,6 +255,29 @@ def test_propagation_leaves_out_the_frames_where_a_track_has_drifted_off_the_obj
     assert all(_iou(gated[t], truth[t]) > 0.7 for t in range(5, n))  # the square still spreads
 
 
+def test_propagation_reaches_tracks_seeded_on_the_object_later_through_their_co_moving_neighbours():
+    n = 12
+    frames, truth = _moving_square_clip(n=n)
+    tracks, nbg = _square_tracks(n)
+    xy, vis = tracks.xy.copy(), tracks.visible.copy()
+    vis[8:, nbg:] = False  # the square's first tracks end in frame 7
+    # new tracks on the square from frame 2 on, between the first ones: inside the masks in two of
+    # their ten frames, too few to be propagated by their own share
+    late = xy[:, nbg:] + 1.0
+    late_vis = np.zeros(late.shape[:2], bool)
+    late_vis[2:] = True
+    tracks = Tracks(np.concatenate([xy, late], 1), np.concatenate([vis, late_vis], 1))
+    masks = truth.copy()
+    masks[4:] = False  # the classifier saw the square moving in the first four frames only
+    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
+    alone = propagate_along_tracks(masks, tracks, frames, cfg)
+    assert not alone[8:].any()  # no propagated track is left on the square after frame 7
+    co = propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_comotion=0.01))
+    assert all(_iou(co[t], truth[t]) > 0.7 for t in range(n)), [round(_iou(co[t], truth[t]), 2) for t in range(n)]
+    assert not (co & ~truth).any(axis=0)[:, :5].any()  # the still background next to it does not move with it
+    assert (co & ~truth).sum() < 0.1 * truth.sum()
+
+
 def test_segment_video_seeds_the_refinement_with_the_propagated_pixels(scene, monkeypatch):
     import segmentation.masks as masks_mod
 
