@@ -327,19 +327,14 @@ def propagate_along_tracks(
     flagged = inside.sum(0) >= cfg.propagate_share * life[keep]
     if not flagged.any():
         return np.zeros(masks.shape, bool)
-    dynamic = v & flagged[None]
-    if cfg.propagate_colour_tol is not None:
-        dynamic &= inside | (_colour_distance_to_masked(frames, xy, inside, flagged) <= cfg.propagate_colour_tol)
+    tol = cfg.propagate_colour_tol
+    dynamic = _matching_frames(frames, xy, v, inside, flagged, tol)
+    spacing = track_spacing(Tracks(xy, v))
     if cfg.propagate_comotion is not None:
         # tracks that move with the dynamic ones over their common frames join them, in all their
         # frames or (colour check) in those whose colour matches theirs over the common frames
-        radius = 2.0 * track_spacing(Tracks(xy, v))
-        common = _comoving(xy, v, dynamic, radius, cfg.propagate_comotion * max(h, w), cfg.propagate_min_frames)
-        linked = common.any(0)
-        extra = v & linked[None]
-        if cfg.propagate_colour_tol is not None:
-            extra &= common | (_colour_distance_to_masked(frames, xy, common, linked) <= cfg.propagate_colour_tol)
-        dynamic |= extra
+        common = _comoving(xy, v, dynamic, 2.0 * spacing, cfg.propagate_comotion * max(h, w), cfg.propagate_min_frames)
+        dynamic |= _matching_frames(frames, xy, v, common, common.any(0), tol)
     # each track twice: its dynamic positions with probability 1, its other positions with 0
     k = len(keep)
     both_xy = np.transpose(np.concatenate([xy, xy], 1), (1, 0, 2))
@@ -347,10 +342,20 @@ def propagate_along_tracks(
     wf = WindowFeatures(np.arange(n), 0, np.r_[keep, keep], both_xy, both_vis, np.zeros((2 * k, n, 0), np.float32), np.zeros((2 * k, 0), np.float32))
     prob = coarse_probabilities(
         [wf], [np.r_[np.ones(k), np.zeros(k)].astype(np.float32)], n, h, w,
-        sigma=cfg.splat_sigma * track_spacing(Tracks(xy, v)),
+        sigma=cfg.splat_sigma * spacing,
         min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
     )
     return prob > 0.5
+
+
+def _matching_frames(frames: np.ndarray, xy: np.ndarray, vis: np.ndarray, inside: np.ndarray, flagged: np.ndarray, tol: float | None) -> np.ndarray:
+    """[N, K] visible positions of the ``flagged`` tracks that are ``inside`` or, with a colour
+    tolerance ``tol``, whose colour lies within it of the track's median colour inside (all their
+    visible positions when ``tol`` is None)."""
+    out = vis & flagged[None]
+    if tol is not None:
+        out &= inside | (_colour_distance_to_masked(frames, xy, inside, flagged) <= tol)
+    return out
 
 
 def _comoving(xy: np.ndarray, vis: np.ndarray, dynamic: np.ndarray, radius: float, tol: float, min_common: int) -> np.ndarray:
