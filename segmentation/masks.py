@@ -91,6 +91,21 @@ def save_classifier(path: str | Path, model: TrajectoryClassifier, features: Fea
         torch.save(payload, tmp)
 
 
+def weights_digest(path: str | Path | None = None) -> str | None:
+    """SHA-1 of a classifier weights file (``None``: the shipped one), None when it does not
+    exist: retrained weights written over the same path change it."""
+    import hashlib
+
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.is_file():
+        return None
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def load_classifier(path: str | Path | None = None, device: str | torch.device | None = None) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
     """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config, info)."""
     from stillsplat.config import _build

@@ -33,7 +33,7 @@ from recon.morphology import dilate_masks
 from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
-from segmentation.masks import SegmentationConfig, segment_video
+from segmentation.masks import SegmentationConfig, segment_video, weights_digest
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
@@ -351,7 +351,9 @@ class Pipeline:
     def stage_masks(self, video: Video, tracks: Tracks, cameras: Cameras, depth: Depth) -> Masks:
         mode = self.cfg.masks
         seg_cfg = stage_config(self.cfg.segmentation) if mode == "pred" else None
-        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg)
+        # the weights' content, not only their path: retrained weights replace the shipped file
+        weights = weights_digest(self.cfg.segmentation.weights) if mode == "pred" else None
+        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg, weights)
         self.fp["masks"] = fp
         n, H, W = len(video), video.height, video.width
         files = [self.out / "masks", self.out / "masks_coarse", self.out / "masks.npz"]
@@ -397,6 +399,8 @@ class Pipeline:
         seed = self.cfg.seed + sc.train.seed
 
         def run() -> dict:
+            # poses refined by an earlier run of this folder must not reach this run's renders
+            (self.out / "cameras_refined.json").unlink(missing_ok=True)
             torch.manual_seed(seed)
             W, H = self._train_size(video)
             cams = cameras.scaled(W, H)
@@ -437,9 +441,13 @@ class Pipeline:
             res = train(params, views, tcfg, checkpoint=ckpt, progress=not self.quiet, desc="splat")
             save_ply(res.params, path)
             if tcfg.pose_refine:
+                # the trained views get their refined poses, the frames skipped by
+                # splat.frame_stride keep theirs
+                T = cams.T_cam_world.copy()
+                T[ids] = res.T_cam_world.double().numpy()
                 refined = Cameras(
                     cams.K,
-                    res.T_cam_world.double().numpy(),
+                    T,
                     W,
                     H,
                     cams.names,

@@ -199,3 +199,40 @@ def test_interrupted_run_resumes(tmp_path):
     assert json.loads((out / "stages.json").read_text())["splat"]["info"]["resumed_from_step"] == 0
     for k in fresh:
         assert np.allclose(fresh[k].numpy(), resumed[k].numpy(), atol=1e-5), k
+
+
+def test_pose_refinement_with_a_frame_stride_and_no_stale_refined_poses(tmp_path):
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    out = tmp_path / "out"
+    assert tiny_cfg().splat.frame_stride == 2  # the fast preset trains on every other frame
+    run_pipeline(scene, out, tiny_cfg("masks=gt", "splat.train.pose_refine=true"), quiet=True)
+    refined = Cameras.load(out / "cameras_refined.json")
+    cams = Cameras.load(out / "cameras.json")
+    assert len(refined) == len(cams) == 6
+    # the frames skipped by the stride keep their poses, the trained ones were refined
+    assert np.allclose(refined.T_cam_world[1::2], cams.T_cam_world[1::2], atol=1e-6)
+    assert not np.allclose(refined.T_cam_world[::2], cams.T_cam_world[::2], atol=1e-9)
+    # a later run without refinement (and at another size) must not render with those poses
+    run_pipeline(scene, out, tiny_cfg("masks=gt", "splat.width=96"), quiet=True)
+    assert not (out / "cameras_refined.json").exists()
+    render = cv2.imread(str(out / "renders" / "00000.png"))
+    assert render.shape[1] == 96
+
+
+def test_masks_rerun_when_the_weights_file_changes(tmp_path, capsys):
+    import torch
+
+    from segmentation.masks import DEFAULT_WEIGHTS
+
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    cfg = tiny_cfg(f"segmentation.weights={weights}")
+    run_pipeline(scene, tmp_path / "out", cfg, quiet=True)
+    run_pipeline(scene, tmp_path / "out", cfg)
+    assert "[masks] reusing" in capsys.readouterr().out
+    payload = torch.load(weights, weights_only=True)  # the same path, retrained content
+    payload["info"] = {**payload.get("info", {}), "retrained": True}
+    torch.save(payload, weights)
+    run_pipeline(scene, tmp_path / "out", cfg)
+    assert "[masks] running" in capsys.readouterr().out
