@@ -132,8 +132,9 @@ def _resolve_folder(
         raise SceneError(
             f"a sequence ({cfg.sequence!r}) was given but {path} has no JPEGImages/ folder (not a DAVIS root)"
         )
-    if path.parent.parent.name == "JPEGImages":  # ROOT/JPEGImages/<res>/<seq>
-        masks_dir = path.parents[2] / "Annotations" / path.parent.name / path.name
+    full = path.resolve()  # "." or "../seq" inside a DAVIS tree name no parents of their own
+    if full.parent.parent.name == "JPEGImages":  # ROOT/JPEGImages/<res>/<seq>
+        masks_dir = full.parents[2] / "Annotations" / full.parent.name / full.name
         return path, masks_dir if masks_dir.is_dir() else None, None
     if (path / "images").is_dir():
         masks_dir = next((path / d for d in MASK_DIRS if (path / d).is_dir()), None)
@@ -151,11 +152,17 @@ def _list_images(folder: Path, notes: list[str]) -> list[Path]:
     if not images:
         videos = [n for n in others if Path(n).suffix.lower() in VIDEO_EXTS]
         hint = f" It holds a video ({videos[0]}): pass that file instead." if videos else ""
-        found = (
-            f" Found: {', '.join(others[:5])}{' ...' if len(others) > 5 else ''}."
-            if others
-            else " It is empty."
-        )
+        subdirs = sorted((p.name for p in entries if p.is_dir()), key=_natural_key)
+        if others:
+            found = f" Found: {', '.join(others[:5])}{' ...' if len(others) > 5 else ''}."
+        elif subdirs:
+            found = (
+                f" It holds folders ({', '.join(subdirs[:5])}{' ...' if len(subdirs) > 5 else ''}):"
+                f" pass one of them, e.g. {folder / subdirs[0]}."
+            )
+        else:
+            found = " It is empty."
+
         raise SceneError(f"no *.jpg / *.png frames in {folder}.{found}{hint}")
     if others:
         notes.append(
@@ -275,9 +282,24 @@ def _read_masks(
             raise SceneError(
                 f"{mp} is {m.shape[1]}x{m.shape[0]} but the frames are {w}x{h}; masks must match the frames' size"
             )
-        out[i] = (m.max(axis=2) if m.ndim == 3 else m) > 0
+        out[i] = _mask_pixels(m)
     notes.append(f"ground-truth masks read from {masks_dir}")
     return out
+
+
+def _mask_pixels(m: np.ndarray) -> np.ndarray:
+    """Dynamic pixels of a mask image: grey or colour > 0; with an alpha channel, only the opaque
+    pixels count (a cut-out on a transparent background), or the alpha alone when the colour is
+    black everywhere (a mask stored in the alpha channel)."""
+    if m.ndim == 2:
+        return m > 0
+    colour = m[..., :3].max(axis=2) > 0
+    if m.shape[2] < 4:
+        return colour
+    alpha = m[..., 3] > 0
+    if colour.any():
+        return colour & alpha
+    return alpha if not alpha.all() else np.zeros(m.shape[:2], bool)
 
 
 def _working_size(full_size: tuple[int, int], width: int) -> tuple[int, int]:

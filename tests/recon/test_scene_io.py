@@ -74,6 +74,38 @@ def test_davis_root_with_sequence_and_direct_path(tmp_path):
         load_scene(root, sequence="cat")
 
 
+def test_davis_sequence_given_as_a_relative_path_keeps_its_masks(tmp_path, monkeypatch):
+    root, masks = _davis(tmp_path)
+    monkeypatch.chdir(root / "JPEGImages/480p/dog")
+    assert np.array_equal(load_scene(".", width=0).video.gt_masks, masks)
+    monkeypatch.chdir(root / "JPEGImages/480p")
+    assert np.array_equal(load_scene("../480p/dog", width=0).video.gt_masks, masks)
+
+
+def test_folder_of_sequence_folders_names_them(tmp_path):
+    root, _ = _davis(tmp_path)
+    with pytest.raises(SceneError, match=r"holds folders \(dog\): pass one of them"):
+        load_scene(root / "JPEGImages/480p")
+
+
+def test_rgba_masks_count_opaque_coloured_pixels_or_the_alpha(tmp_path):
+    _write(tmp_path / "s/images", _frames(3))
+    (tmp_path / "s/masks").mkdir()
+    opaque = np.zeros((48, 64, 4), np.uint8)
+    opaque[..., 3] = 255  # an opaque black mask with a white square
+    opaque[5:10, 5:10, :3] = 255
+    cutout = np.zeros((48, 64, 4), np.uint8)
+    cutout[..., :3] = 255  # white everywhere, transparent except the square
+    cutout[5:10, 5:10, 3] = 255
+    in_alpha = np.zeros((48, 64, 4), np.uint8)
+    in_alpha[5:10, 5:10, 3] = 255  # black everywhere, the mask in the alpha channel
+    for i, m in enumerate((opaque, cutout, in_alpha)):
+        cv2.imwrite(str(tmp_path / f"s/masks/{i:05d}.png"), m)
+    v = load_scene(tmp_path / "s", width=0).video
+    assert v.gt_masks.sum(axis=(1, 2)).tolist() == [25, 25, 25]
+    assert v.gt_masks[:, 5:10, 5:10].all()
+
+
 def test_images_and_masks_folders(tmp_path):
     _write(tmp_path / "s/images", _frames(3))
     (tmp_path / "s/masks").mkdir()
