@@ -32,10 +32,22 @@ def _is_dataclass_type(tp: Any) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 
 
+class _OverrideText(str):
+    """A ``--set`` value that YAML reads as something other than a string: string fields take the
+    text as typed (``scene.sequence=0001`` stays "0001"), all others its YAML value."""
+
+    parsed: Any = None
+
+
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Check/convert ``value`` to the annotated type ``tp``; raise ConfigError naming ``key``."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
+    if isinstance(value, _OverrideText):
+        takes_text = tp is str or (origin in (typing.Union, types.UnionType) and str in args)
+        if takes_text and value.parsed is not None:
+            return str(value)
+        value = value.parsed
     if tp is Any:
         return value
     if origin in (typing.Union, types.UnionType):
@@ -85,6 +97,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 4e-4 (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
         return float(value)
@@ -142,6 +159,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as e:
         raise ConfigError(f"override {text!r}: cannot parse value: {e}") from e
+    if not isinstance(value, (str, list, dict)):
+        text_value = _OverrideText(raw.strip())
+        text_value.parsed = value
+        value = text_value
     return key.split("."), value
 
 

@@ -77,3 +77,15 @@ def test_the_set_example_in_the_help_is_a_valid_pipeline_setting():
     for part in key.split("."):
         node = getattr(node, part)
     assert str(node) == value
+
+
+def test_overrides_keep_the_text_of_string_fields_and_read_exponents_as_numbers():
+    cfg = load_config(Outer, None, ["name=0001", "inner.lr=4e-4", "maybe=1e-3"])
+    assert cfg.name == "0001" and cfg.inner.lr == 4e-4 and cfg.maybe == 1e-3
+    assert load_config(Outer, None, ["name=true"]).name == "true"
+    assert load_config(Outer, None, ["maybe=null"]).maybe is None
+    assert load_config(Outer, None, ["inner.steps=7"]).inner.steps == 7
+    with pytest.raises(ConfigError, match="inner.steps"):
+        load_config(Outer, None, ["inner.steps=4e-4"])
+    with pytest.raises(ConfigError, match="inner.lr"):
+        load_config(Outer, None, ["inner.lr=fast"])
