@@ -399,12 +399,27 @@ def resolve_preset(preset: str) -> str:
 
 
 def run(args: argparse.Namespace) -> None:
+    from stillsplat.config import ConfigError, load_config
+    from stillsplat.pipeline import PipelineConfig
+
     if args.davis_root is None:
         raise SystemExit("give --davis-root ROOT or set DAVIS_ROOT")
     root = Path(args.davis_root)
     if not (root / "JPEGImages").is_dir():
         raise SystemExit(f"{root} is not a DAVIS root (no JPEGImages/ inside)")
-    available = sorted(p.name for p in (root / "JPEGImages" / "480p").iterdir() if p.is_dir())
+    preset = resolve_preset(args.preset)
+    try:
+        resolution = load_config(PipelineConfig, preset, args.overrides).scene.resolution
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from e
+    seq_dir = root / "JPEGImages" / resolution
+    if not seq_dir.is_dir():
+        have = sorted(p.name for p in (root / "JPEGImages").iterdir() if p.is_dir())
+        raise SystemExit(
+            f"{seq_dir} does not exist (resolutions here: {', '.join(have) or 'none'}); "
+            "pick one with --set scene.resolution=NAME"
+        )
+    available = sorted(p.name for p in seq_dir.iterdir() if p.is_dir())
     if args.sequences:
         names = [s.strip() for s in args.sequences.split(",") if s.strip()]
     elif args.split == "das3r":
@@ -414,10 +429,9 @@ def run(args: argparse.Namespace) -> None:
     missing = [n for n in names if n not in available]
     if missing or not names:
         raise SystemExit(
-            f"sequences {missing or names} not found under {root}/JPEGImages/480p (have {available})"
+            f"sequences {missing or names} not found under {seq_dir} (have {available})"
         )
     specs = [SceneSpec(n, str(root), [f"scene.sequence={n}"]) for n in names]
-    preset = resolve_preset(args.preset)
     results = run_benchmark(
         specs,
         args.out,

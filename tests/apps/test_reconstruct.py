@@ -86,3 +86,18 @@ def test_bad_override_is_a_clear_error(tmp_path):
 def test_help_explains():
     res = run("--help")
     assert res.returncode == 0 and "--masks" in res.stdout and "--demo" in res.stdout
+
+
+def test_each_sequence_of_a_davis_root_gets_its_own_default_folder(tmp_path):
+    rng = np.random.default_rng(0)
+    for seq in ("a", "b"):
+        folder = tmp_path / "DAVIS" / "JPEGImages" / "480p" / seq
+        folder.mkdir(parents=True)
+        for i in range(2):
+            cv2.imwrite(str(folder / f"{i:05d}.jpg"), rng.integers(0, 256, (24, 32, 3), dtype=np.uint8))
+    for seq in ("a", "b"):
+        # no Annotations: --masks gt stops after the frames stage, in the sequence's own folder
+        r = run("DAVIS", "--quiet", "--masks", "gt", "--set", f"scene.sequence={seq}", cwd=tmp_path)
+        assert r.returncode == 1 and "needs ground-truth masks" in r.stderr
+        assert (tmp_path / "out" / seq / "config.yaml").is_file()
+    assert not (tmp_path / "out" / "DAVIS").exists()

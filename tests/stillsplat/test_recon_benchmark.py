@@ -68,3 +68,17 @@ def test_recon_benchmark_as_ray_tasks(tmp_path):
         ray.shutdown()
     check_results(results, out)
     assert results["timing"]["backend"] == "ray"
+
+
+def test_recon_benchmark_takes_the_davis_resolution_from_the_settings(tmp_path):
+    import subprocess
+    import sys
+
+    root = tmp_path / "davis"
+    (root / "JPEGImages" / "1080p" / "dog").mkdir(parents=True)
+    app = [sys.executable, str(REPO / "apps" / "benchmark.py"), "recon", "--davis-root", str(root), "--out", str(tmp_path / "b")]
+    r = subprocess.run([*app, "--sequences", "dog"], capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "480p does not exist (resolutions here: 1080p)" in r.stderr and "scene.resolution" in r.stderr
+    r = subprocess.run([*app, "--sequences", "cat", "--set", "scene.resolution=1080p"], capture_output=True, text=True)
+    assert "sequences ['cat'] not found under" in r.stderr and "1080p" in r.stderr and "dog" in r.stderr
