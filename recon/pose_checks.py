@@ -208,3 +208,60 @@ def static_consistency(
         pairs.append([a, b, good / len(r)])
     frac = ok_total / n_total if n_total else float("nan")
     return {"frac": frac, "region": region, "pixels": n_total, "pairs": pairs}
+
+
+def _sampson(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Sampson distance (pixels) of the matches xa -> xb [M, 2] to the fundamental matrix F."""
+    a = np.c_[xa, np.ones(len(xa))]
+    b = np.c_[xb, np.ones(len(xb))]
+    Fa, Ftb = a @ F.T, b @ F
+    num = np.einsum("ij,ij->i", b, Fa) ** 2
+    return np.sqrt(num / np.maximum(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2, 1e-18))
+
+
+def track_support(
+    xy: np.ndarray,  # [N, K, 2] track positions (NaN where absent)
+    visible: np.ndarray,  # [N, K] bool
+    K: np.ndarray,  # [N, 3, 3]
+    T_cam_world: np.ndarray,  # [N, 4, 4]
+    *,
+    min_depth: float,
+    tol_px: float = 1.0,
+    n_pairs: int = 8,
+    max_gap: int = 6,
+    seed: int = 0,
+) -> dict:
+    """How much of the tracked motion the poses explain, against what a rigid two-view model does.
+
+    For frame pairs spread over the clip, the share of the tracks seen in both frames (moving ones
+    included) that lie within ``tol_px`` of their static segment under the poses
+    (:func:`static_residual`), and the share within ``tol_px`` (Sampson distance) of the
+    fundamental matrix fitted to the same tracks (RANSAC). The second is an upper bound for any
+    poses; a clearly lower first share means static structure with parallax that the poses do not
+    explain (wrong translations or focal length, or a rotation-only model of a moving camera),
+    which the segmentation then tends to take for moving.
+
+    Returns ``{"cameras": float, "fundamental": float, "pairs": [[a, b, cameras, fundamental], ...]}``
+    (shares None when no pair has enough tracks).
+    """
+    n = len(xy)
+    pairs = []
+    ok_cam = ok_fund = total = 0
+    for a, b in pair_schedule(n, n_pairs, max_gap) if n >= 2 else []:
+        both = visible[a] & visible[b]
+        if both.sum() < 16:
+            continue
+        xa, xb = xy[a, both].astype(np.float64), xy[b, both].astype(np.float64)
+        cv2.setRNGSeed(seed)
+        F, _ = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, tol_px, 0.999)
+        if F is None or F.shape[0] < 3:
+            continue
+        fund = int((_sampson(F[:3], xa, xb) < tol_px).sum())
+        cam = int((static_residual(xa, xb, K[a], K[b], T_cam_world[a], T_cam_world[b], min_depth) < tol_px).sum())
+        ok_cam += cam
+        ok_fund += fund
+        total += len(xa)
+        pairs.append([a, b, round(cam / len(xa), 3), round(fund / len(xa), 3)])
+    if not total:
+        return {"cameras": None, "fundamental": None, "pairs": pairs}
+    return {"cameras": round(ok_cam / total, 3), "fundamental": round(ok_fund / total, 3), "pairs": pairs}

@@ -94,6 +94,9 @@ class PipelineConfig:
     splat: SplatConfig = field(default_factory=SplatConfig)
 
 
+# the cameras stage warns when a fitted fundamental matrix explains this share of the tracks more
+# than the cameras do (dog, horsejump-high, dance-twirl and the demo: 0.01-0.12; goat 0.29)
+TRACK_SUPPORT_GAP = 0.2
 LONG_CLIP_FRAMES = 150  # above this many frames the pipeline suggests keeping fewer
 
 
@@ -303,6 +306,8 @@ class Pipeline:
                 )
             from recon.colmap_io import write_colmap_text
 
+            support = self._track_support(cams, pts, tracks)
+            cams.info["track_support"] = support
             cams.save(self.out / "cameras.json")
             atomic_save_npz(self.out / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
             with atomic_dir(self.out / "colmap") as tmp:
@@ -311,6 +316,7 @@ class Pipeline:
                 "path": cams.info.get("path"),
                 "points": len(pts.xyz),
                 "track_ba": cams.info.get("track_ba"),
+                "track_support": {k: support[k] for k in ("cameras", "fundamental")},
             }
 
         self.runner.run("cameras", fp, files, run)
@@ -318,6 +324,27 @@ class Pipeline:
         with np.load(self.out / "points.npz") as d:
             pts = SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
         return cams, pts
+
+    def _track_support(self, cams: Cameras, pts: SparsePoints, tracks: Tracks) -> dict:
+        """recon.pose_checks.track_support of the cameras on the tracks, with a warning when a
+        rigid two-view model explains clearly more of the tracks than the cameras do."""
+        from recon.pose_checks import StaticCheckConfig, min_scene_depth, track_support
+
+        support = track_support(
+            tracks.xy,
+            tracks.visible,
+            cams.K,
+            cams.T_cam_world,
+            min_depth=min_scene_depth(cams.T_cam_world, pts.xyz, StaticCheckConfig()),
+        )
+        c, f = support["cameras"], support["fundamental"]
+        if c is not None and f - c > TRACK_SUPPORT_GAP:
+            self._log(
+                f"[cameras] warning: the poses explain {c:.0%} of the tracks between frame pairs, "
+                f"a rigid two-view model {f:.0%}: static structure with parallax may be masked as "
+                "moving (README.md, Limitations)"
+            )
+        return support
 
     def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
         fp = fingerprint(
@@ -523,7 +550,7 @@ class Pipeline:
         metrics["gaussians"] = splat.get("gaussians")
         metrics["cameras"] = {
             k: cameras.info.get(k)
-            for k in ("path", "reason", "checks", "f_over_w", "registered")
+            for k in ("path", "reason", "checks", "f_over_w", "registered", "track_support")
             if k in cameras.info
         }
         # photometric agreement with the input on static pixels (GT-static when known)

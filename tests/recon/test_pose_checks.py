@@ -8,6 +8,7 @@ from recon.pose_checks import (
     pair_schedule,
     static_consistency,
     static_residual,
+    track_support,
 )
 from tests.recon.panclip import pan_clip
 
@@ -98,3 +99,26 @@ def test_static_consistency_rejects_poses_that_follow_a_dominant_subject():
     assert with_masks["region"] == "static" and with_masks["frac"] > 0.9
     with pytest.raises(ValueError, match="static_consistency"):
         static_consistency(frames, Ks[:2], T_true, min_depth=1.0)
+
+
+def test_track_support_tells_poses_that_leave_out_the_parallax():
+    rng = np.random.default_rng(3)
+    n = 8
+    X = np.c_[rng.uniform(-3, 3, (400, 2)), rng.uniform(2, 12, 400)]  # a static scene with depth
+    T = np.stack([_pose([0, 0.01 * i, 0], [-0.08 * i, 0, 0]) for i in range(n)])  # a sideways move
+    xy = np.stack([_project(t, X)[0] for t in T])
+    vis = np.ones(xy.shape[:2], bool)
+    Ks = np.repeat(K[None], n, 0)
+    # ten percent of the tracks on a moving object: neither model explains them
+    xy[:, :40] += np.arange(n)[:, None, None] * np.array([0.0, 3.0])
+    good = track_support(xy, vis, Ks, T, min_depth=1.0)
+    assert good["fundamental"] == pytest.approx(0.9, abs=0.03)
+    assert good["cameras"] == pytest.approx(good["fundamental"], abs=0.03) and len(good["pairs"]) >= 2
+    # the same clip seen through a rotation-only model: most of the parallax is left unexplained
+    rot_only = T.copy()
+    rot_only[:, :3, 3] = 0
+    bad = track_support(xy, vis, Ks, rot_only, min_depth=1.0)
+    assert bad["fundamental"] == pytest.approx(good["fundamental"], abs=0.03)
+    assert bad["cameras"] < good["cameras"] - 0.3
+    none = track_support(xy[:, :5], vis[:, :5], Ks, T, min_depth=1.0)  # too few tracks per pair
+    assert none["cameras"] is None and none["fundamental"] is None and none["pairs"] == []

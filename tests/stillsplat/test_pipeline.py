@@ -236,3 +236,15 @@ def test_masks_rerun_when_the_weights_file_changes(tmp_path, capsys):
     torch.save(payload, weights)
     run_pipeline(scene, tmp_path / "out", cfg)
     assert "[masks] running" in capsys.readouterr().out
+
+
+def test_cameras_that_leave_out_the_parallax_are_reported(tmp_path, capsys):
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1, camera_motion="sideways", num_frames=12)
+    # a rotation-only model of a camera that moves sideways explains little of the tracked motion
+    run_pipeline(scene, tmp_path / "rot", tiny_cfg("masks=gt", "cameras.paths=[rotation_only]"))
+    log = capsys.readouterr().out
+    support = Cameras.load(tmp_path / "rot" / "cameras.json").info["track_support"]
+    assert support["fundamental"] - support["cameras"] > 0.2
+    assert "[cameras] warning: the poses explain" in log
+    metrics = json.loads((tmp_path / "rot" / "metrics.json").read_text())
+    assert metrics["cameras"]["track_support"]["cameras"] == support["cameras"]
