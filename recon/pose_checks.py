@@ -236,10 +236,12 @@ def track_support(
     For frame pairs spread over the clip, the share of the tracks seen in both frames (moving ones
     included) that lie within ``tol_px`` of their static segment under the poses
     (:func:`static_residual`), and the share within ``tol_px`` (Sampson distance) of the
-    fundamental matrix fitted to the same tracks (RANSAC). The second is an upper bound for any
-    poses; a clearly lower first share means static structure with parallax that the poses do not
-    explain (wrong translations or focal length, or a rotation-only model of a moving camera),
-    which the segmentation then tends to take for moving.
+    fundamental matrix fitted to the same tracks (RANSAC). The second is (up to RANSAC) an upper
+    bound for any poses. A clearly lower first share means motion that a rigid two-view model
+    explains and the poses do not: most often static structure with parallax (wrong translations
+    or focal length, or a rotation-only model of a moving camera), which the segmentation then
+    tends to take for moving; but when the camera barely translates, the fitted matrix can also
+    absorb a moving object.
 
     Returns ``{"cameras": float, "fundamental": float, "pairs": [[a, b, cameras, fundamental], ...]}``
     (shares None when no pair has enough tracks).
