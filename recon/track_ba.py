@@ -12,8 +12,9 @@ objects, which no static point explains, weigh little. The intrinsics stay fixed
 short clip constrain the focal length poorly, and the SfM stage has already chosen it with checks.
 
 The refined poses are kept only when they stay close to the SfM ones (``max_rotation_change_deg``)
-and explain the tracks better (the median reprojection error drops); otherwise the SfM cameras are
-returned unchanged. The sparse points become the refined track points (the SIFT points would not
+and explain the tracks better (the median reprojection error drops, or a clearly larger share of
+the track observations lies within a pixel of its point); otherwise the SfM cameras are returned
+unchanged. The sparse points become the refined track points (the SIFT points would not
 fit the new poses), with their observations, in the same gauge as the SfM stage: world = first
 camera, median point depth 1.
 """
@@ -40,6 +41,10 @@ class TrackBAConfig:
     max_iterations: int = 30  # Levenberg-Marquardt iterations (it converges in far fewer)
     max_rotation_change_deg: float = 2.0  # refined poses further from the SfM ones are rejected
     max_point_error_px: float = 2.0  # refined points with a larger mean error are not kept
+    # the refined poses are also kept when they explain this much more of the tracks between frame
+    # pairs (recon.pose_checks.track_support, within inlier_px), though the median error rose
+    inlier_px: float = 1.0
+    min_inlier_gain: float = 0.05
     mask_dilate_px: int = 3  # grow known dynamic masks by this much before dropping tracks on them
     threads: int = 1  # Ceres threads (1: the same result on every run)
     seed: int = 0
@@ -73,6 +78,18 @@ def _points(rec, pids: list[int]) -> np.ndarray:
         if rec.exists_point3D(pid):
             out[j] = rec.points3D[pid].xyz
     return out
+
+
+def _support(tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: TrackBAConfig) -> float:
+    """Share of the tracks between frame pairs that poses T explain (points X give the nearest depth)."""
+    from recon.pose_checks import StaticCheckConfig, min_scene_depth, track_support
+
+    X = X[np.isfinite(X).all(1)]
+    res = track_support(
+        tracks.xy, tracks.visible, K, T, min_depth=min_scene_depth(T, X, StaticCheckConfig()),
+        tol_px=cfg.inlier_px, seed=cfg.seed,
+    )
+    return float(res["cameras"]) if res["cameras"] is not None else 0.0
 
 
 def select_tracks(
@@ -188,16 +205,26 @@ def refine_with_tracks(
     proj, z = _project(K @ T_new[:, :3, :], X_new)
     err_new = np.linalg.norm(proj - xy[:, keep], axis=-1)
     after = float(np.median(err_new[vis_k]))
+    # the share of all tracks that the poses explain (recon.pose_checks.track_support): poses that
+    # fit the far background to a tenth of a pixel and the near static structure not at all have
+    # a low median error, and the adjustment that also fits the near structure raises it
+    share_before = _support(tracks, K, T, X_fit, cfg)
+    share_after = _support(tracks, K, T_new, X_new, cfg)
     change = rotation_differences_deg(T, T_new)
     info.update(
         {
             "median_error_px": [round(before, 4), round(after, 4)],
+            "inlier_share": [round(share_before, 4), round(share_after, 4)],
             "max_rotation_change_deg": round(float(change.max()), 4),
             "median_rotation_change_deg": round(float(np.median(change[1:])) if n > 1 else 0.0, 4),
         }
     )
-    if not np.isfinite(T_new).all() or not after < before:
-        info["reason"] = f"the adjustment did not lower the median track error ({before:.3f} -> {after:.3f} px)"
+    better = after < before or share_after >= share_before + cfg.min_inlier_gain
+    if not np.isfinite(T_new).all() or not better:
+        info["reason"] = (
+            f"the adjustment did not lower the median track error ({before:.3f} -> {after:.3f} px) "
+            f"nor explain more of the tracks ({share_before:.3f} -> {share_after:.3f} of them within {cfg.inlier_px} px)"
+        )
         return cameras, None, info
     if change.max() > cfg.max_rotation_change_deg:
         info["reason"] = (

@@ -123,3 +123,20 @@ def test_estimate_cameras_refines_sfm_paths_given_tracks():
     off = CameraConfig(backend="test-bas-relief", track_ba=TrackBAConfig(enabled=False))
     same, _ = estimate_cameras(video, off, tracks=tracks)
     assert np.allclose(same.T_cam_world, plain.T_cam_world)
+
+
+def test_refinement_reports_how_much_more_of_the_tracks_it_explains():
+    gt = _orbit()
+    tracks = _scene(gt)
+    # translations turned 20 degrees about the vertical: the far points still fit, the near ones not
+    bad = Cameras(gt.K.copy(), gt.T_cam_world.copy(), W, H, list(gt.names), dict(gt.info))
+    turn = Rotation.from_rotvec([0.0, np.radians(20.0), 0.0]).as_matrix()
+    for i in range(len(bad)):
+        R = bad.T_cam_world[i, :3, :3]
+        c = -R.T @ bad.T_cam_world[i, :3, 3]
+        bad.T_cam_world[i, :3, 3] = -R @ (turn @ c)
+    new, pts, info = refine_with_tracks(bad, tracks, cfg=TrackBAConfig(max_tracks=1000))
+    assert info["accepted"], info
+    before, after = info["inlier_share"]
+    assert after > before + TrackBAConfig().min_inlier_gain and after > 0.8
+    assert camera_errors(new, gt)["tdir_err_deg_median"] < 0.5 * camera_errors(bad, gt)["tdir_err_deg_median"]
