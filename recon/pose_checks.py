@@ -267,3 +267,18 @@ def track_support(
     if not total:
         return {"cameras": None, "fundamental": None, "pairs": pairs}
     return {"cameras": round(ok_cam / total, 3), "fundamental": round(ok_fund / total, 3), "pairs": pairs}
+
+
+def track_support_of(
+    xy: np.ndarray,  # [N, K, 2]
+    visible: np.ndarray,  # [N, K] bool
+    K: np.ndarray,  # [N, 3, 3]
+    T_cam_world: np.ndarray,  # [N, 4, 4]
+    points: np.ndarray,  # [P, 3] the cameras' scene points (non-finite rows ignored)
+    **kw,
+) -> dict:
+    """:func:`track_support` with the nearest plausible depth taken from the cameras' points
+    (:func:`min_scene_depth`); ``kw`` as for :func:`track_support`."""
+    points = points[np.isfinite(points).all(1)]
+    min_depth = min_scene_depth(T_cam_world, points, StaticCheckConfig())
+    return track_support(xy, visible, K, T_cam_world, min_depth=min_depth, **kw)

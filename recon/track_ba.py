@@ -12,9 +12,9 @@ objects, which no static point explains, weigh little. The intrinsics stay fixed
 short clip constrain the focal length poorly, and the SfM stage has already chosen it with checks.
 
 The refined poses are kept only when they stay close to the SfM ones (``max_rotation_change_deg``)
-and explain the tracks better (the median reprojection error drops, or a clearly larger share of
-the track observations lies within a pixel of its point); otherwise the SfM cameras are returned
-unchanged. The sparse points become the refined track points (the SIFT points would not
+and explain the tracks better (the median reprojection error drops, or they explain a clearly
+larger share of the tracks between frame pairs, ``recon.pose_checks.track_support``); otherwise
+the SfM cameras are returned unchanged. The sparse points become the refined track points (the SIFT points would not
 fit the new poses), with their observations, in the same gauge as the SfM stage: world = first
 camera, median point depth 1.
 """
@@ -82,13 +82,9 @@ def _points(rec, pids: list[int]) -> np.ndarray:
 
 def _support(tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: TrackBAConfig) -> float:
     """Share of the tracks between frame pairs that poses T explain (points X give the nearest depth)."""
-    from recon.pose_checks import StaticCheckConfig, min_scene_depth, track_support
+    from recon.pose_checks import track_support_of
 
-    X = X[np.isfinite(X).all(1)]
-    res = track_support(
-        tracks.xy, tracks.visible, K, T, min_depth=min_scene_depth(T, X, StaticCheckConfig()),
-        tol_px=cfg.inlier_px, seed=cfg.seed,
-    )
+    res = track_support_of(tracks.xy, tracks.visible, K, T, X, tol_px=cfg.inlier_px, seed=cfg.seed)
     return float(res["cameras"]) if res["cameras"] is not None else 0.0
 
 

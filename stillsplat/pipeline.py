@@ -328,15 +328,9 @@ class Pipeline:
     def _track_support(self, cams: Cameras, pts: SparsePoints, tracks: Tracks) -> dict:
         """recon.pose_checks.track_support of the cameras on the tracks, with a warning when a
         rigid two-view model explains clearly more of the tracks than the cameras do."""
-        from recon.pose_checks import StaticCheckConfig, min_scene_depth, track_support
+        from recon.pose_checks import track_support_of
 
-        support = track_support(
-            tracks.xy,
-            tracks.visible,
-            cams.K,
-            cams.T_cam_world,
-            min_depth=min_scene_depth(cams.T_cam_world, pts.xyz, StaticCheckConfig()),
-        )
+        support = track_support_of(tracks.xy, tracks.visible, cams.K, cams.T_cam_world, pts.xyz)
         c, f = support["cameras"], support["fundamental"]
         if c is not None and f - c > TRACK_SUPPORT_GAP:
             self._log(
