@@ -282,3 +282,72 @@ def track_support_of(
     points = points[np.isfinite(points).all(1)]
     min_depth = min_scene_depth(T_cam_world, points, StaticCheckConfig())
     return track_support(xy, visible, K, T_cam_world, min_depth=min_depth, **kw)
+
+
+def _ray_point_errors(
+    A: np.ndarray, B: np.ndarray, rho: np.ndarray, obs: np.ndarray, vis: np.ndarray, cap_px: float
+) -> np.ndarray:
+    """[N, K, G] reprojection errors of the points A + rho B (homogeneous image coordinates per
+    frame, [N, K, 3] each) at the inverse depths rho [K, G]; capped, 0 where not visible."""
+    h = A[:, :, None] + rho[None, :, :, None] * B[:, :, None]
+    z = h[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(h[..., :2] / z[..., None] - obs[:, :, None], axis=-1)
+    e = np.where(z > 1e-12, np.minimum(np.nan_to_num(e, nan=cap_px), cap_px), cap_px)
+    return np.where(vis[:, :, None], e, 0.0)
+
+
+def static_point_residual(
+    xy: np.ndarray,  # [N, K, 2] track positions (NaN where absent)
+    visible: np.ndarray,  # [N, K] bool
+    K: np.ndarray,  # [N, 3, 3]
+    T_cam_world: np.ndarray,  # [N, 4, 4]
+    *,
+    min_depth: float,
+    grid: int = 64,
+    cap_px: float = 20.0,
+    chunk: int = 1024,
+) -> np.ndarray:
+    """RMS reprojection error (pixels) of each track against the static point that fits it best.
+
+    The point lies on the ray of the track's middle visible frame, at an inverse depth in
+    [0, 1 / min_depth] (0: at infinity, so that a rotating camera is covered too); the inverse depth
+    is searched on a grid and refined twice around the best value. Per-frame errors are capped at
+    ``cap_px`` (and a point behind a camera counts as the cap). Unlike a two-view residual, this
+    sees the whole track at once: an object moving nearly along the camera's translation, or along
+    its own line of sight, looks static over a few frames but drifts from any one static point over
+    a long clip. Returns [K] float (NaN for tracks visible in fewer than two frames).
+    """
+    n, k = visible.shape
+    R, t = T_cam_world[:, :3, :3], T_cam_world[:, :3, 3]
+    centres = -np.einsum("nji,nj->ni", R, t)
+    K_inv = np.linalg.inv(K)
+    rho0 = np.linspace(0.0, 1.0 / max(min_depth, 1e-9), grid)
+    out = np.full(k, np.nan)
+    frames = np.arange(n)[:, None]
+    for s in range(0, k, chunk):
+        vis = visible[:, s : s + chunk]
+        obs = np.nan_to_num(xy[:, s : s + chunk].astype(np.float64))
+        m = vis.shape[1]
+        first = vis.argmax(0)
+        last = n - 1 - vis[::-1].argmax(0)
+        anchor = np.where(vis, np.abs(frames - 0.5 * (first + last)), np.inf).argmin(0)
+        cols = np.arange(m)
+        ray = np.einsum("kij,kj->ki", K_inv[anchor], np.c_[obs[anchor, cols], np.ones(m)])
+        direction = np.einsum("kji,kj->ki", R[anchor], ray)  # world direction of the anchor ray
+        # the point at inverse depth rho, in camera f and up to the factor rho: A + rho B
+        A = np.einsum("fij,fjl,kl->fki", K, R, direction)
+        B = np.einsum("fij,fkj->fki", K, np.einsum("fij,kj->fki", R, centres[anchor]) + t[:, None])
+        rho = np.broadcast_to(rho0, (m, grid))
+        step = rho0[1] - rho0[0] if grid > 1 else 0.0
+        for level in range(3):
+            e = _ray_point_errors(A, B, rho, obs, vis, cap_px)
+            best = (e**2).sum(0).argmin(1)
+            if level < 2:
+                centre = rho[cols, best]
+                rho = np.clip(centre[:, None] + np.linspace(-step, step, 17)[None], 0.0, None)
+                step /= 8
+        count = vis.sum(0)
+        rms = np.sqrt((e[:, cols, best] ** 2).sum(0) / np.maximum(count, 1))
+        out[s : s + chunk] = np.where(count >= 2, rms, np.nan)
+    return out

@@ -56,13 +56,16 @@ def run_demo(
     metrics["cameras_vs_truth"] = {
         k: round(float(v), 4) for k, v in camera_errors(cams, clip.cameras).items()
     }
+    # per object, the RMS distance (px) of its true tracks from the static point that fits them
+    # best: near 0, no geometric cue can tell the object from the static scene
+    static_fit = clip.object_static_fit()
     metrics["demo"] = {
         "seed": cfg.seed,
         "motion": clip.info.get("motion", d.camera_motion),
         "frames": d.num_frames,
         "objects": [
-            {k: o[k] for k in ("kind", "speed_px", "size_frac") if k in o}
-            for o in clip.info.get("objects", [])
+            {**{k: o[k] for k in ("kind", "speed_px", "size_frac") if k in o}, "static_fit_px": fit}
+            for o, fit in zip(clip.info.get("objects", []), static_fit)
         ],
     }
     atomic_write_json(out / "metrics.json", metrics)

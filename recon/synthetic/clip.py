@@ -115,7 +115,39 @@ class SyntheticClip:
         queries = np.asarray(queries, np.float64)
         if queries.ndim != 2 or queries.shape[1] != 3:
             raise ValueError(f"queries must be [K, 3] (frame, x, y), got {queries.shape}")
-        return _track(self.world, self.cameras, queries)
+        tracks, obj = _track(self.world, self.cameras, queries)
+        return tracks, obj >= 0
+
+    def object_static_fit(self, step: int = 4, min_share: float = 0.5) -> list[float | None]:
+        """Per moving object, how far its motion is from that of a static point (pixels).
+
+        Exact tracks of a grid of pixels (every ``step``-th) in the middle frame, those visible in
+        at least ``min_share`` of the frames; for each, the RMS error of the static point that
+        explains it best under the true cameras (:func:`recon.pose_checks.static_point_residual`);
+        the median over the object's tracks, None for an object with fewer than 5 such tracks.
+        A value near the tracker's own error means that the object's motion over the clip matches
+        a static point at another depth: no method that relies on geometry alone can tell it
+        from the static scene.
+        """
+        from recon.pose_checks import static_point_residual
+
+        if self.world is None:
+            raise ValueError("this clip has no world attached (loaded from disk?)")
+        n, H, W = self.depth.shape
+        ys, xs = np.mgrid[step // 2 : H : step, step // 2 : W : step]
+        queries = np.stack([np.full(xs.size, n // 2), xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
+        tracks, obj = _track(self.world, self.cameras, queries.astype(np.float64))
+        keep = tracks.visible.sum(0) >= max(2, int(np.ceil(min_share * n)))
+        near = float(np.percentile(self.depth[self.depth > 0], 1)) if (self.depth > 0).any() else 1.0
+        rms = static_point_residual(
+            tracks.xy[:, keep], tracks.visible[:, keep], self.cameras.K, self.cameras.T_cam_world,
+            min_depth=0.5 * near,
+        )
+        out: list[float | None] = []
+        for i in range(len(self.info.get("objects", []))):
+            r = rms[obj[keep] == i]
+            out.append(round(float(np.median(r)), 3) if len(r) >= 5 else None)
+        return out
 
 
 def _check(cfg: SyntheticConfig) -> None:
@@ -242,7 +274,9 @@ def _render(
 
 
 def _track(world: World, cameras: Cameras, queries: np.ndarray) -> tuple[Tracks, np.ndarray]:
-    """Exact tracks of query points (frame, x, y): project the hit surface point into every view."""
+    """Exact tracks of query points (frame, x, y): project the hit surface point into every view.
+
+    Returns the tracks and, per query, the index of the moving object it lies on (-1: static)."""
     n, k = len(cameras), len(queries)
     Kinv = np.linalg.inv(world.K)
     prim_of = np.full(k, -1, np.int64)
@@ -287,8 +321,8 @@ def _track(world: World, cameras: Cameras, queries: np.ndarray) -> tuple[Tracks,
             visible[t, rows] = (idx == prim_of[rows]) & (
                 np.abs(t_hit - z[rows]) <= 1e-5 * z[rows] + 1e-7
             )
-    dynamic = np.array([world.prims[i].obj >= 0 for i in prim_of], bool)
-    return Tracks(xy.astype(np.float32), visible), dynamic
+    obj = np.array([world.prims[i].obj for i in prim_of], np.int64)
+    return Tracks(xy.astype(np.float32), visible), obj
 
 
 def _effects(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, Any]:

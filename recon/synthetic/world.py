@@ -614,9 +614,10 @@ def build_world(rng: np.random.Generator, cfg: Any) -> World:
         raise RuntimeError(f"no camera path of kind {motion!r} fits in the room; try another seed")
     cam_xz = np.array([np.linalg.inv(camera(tau))[[0, 2], 3] for tau in taus])
     static.extend(_props(rng, cfg, f, c0, yaw, cam_xz, room))
-    for i in range(len(objects), n_obj):
+    for _slot in range(len(objects), n_obj):
         for _ in range(8):
-            placed = _place_object(rng, cfg, i, K, camera(0.0), static, None)
+            # numbered by position in info["objects"] (an object that fits nowhere is skipped)
+            placed = _place_object(rng, cfg, len(objects), K, camera(0.0), static, None)
             if placed is not None and _clear_of_camera(placed[0], camera, taus):
                 objects.append(placed[0])
                 dyn.extend(placed[1])

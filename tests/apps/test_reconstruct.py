@@ -44,6 +44,8 @@ def test_demo_small(tmp_path):
     assert 0 < metrics["static_psnr_vs_truth"] < 99 and 0 < metrics["static_ssim_vs_truth"] <= 1
     assert 0 <= metrics["never_seen_fraction"] < 1 and 0 < metrics["static_psnr_vs_truth_seen"] < 99
     assert all(o["speed_px"] > 0 for o in metrics["demo"]["objects"])
+    fits = [o["static_fit_px"] for o in metrics["demo"]["objects"]]
+    assert all(f is None or f >= 0 for f in fits)
     assert "mask_metrics" in metrics
     cam_err = metrics["cameras_vs_truth"]
     assert 0 <= cam_err["rot_err_deg_median"] <= cam_err["rot_err_deg_max"] < 180

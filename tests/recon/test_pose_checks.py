@@ -7,6 +7,7 @@ from recon.pose_checks import (
     flow_matches,
     pair_schedule,
     static_consistency,
+    static_point_residual,
     static_residual,
     track_support,
 )
@@ -122,3 +123,48 @@ def test_track_support_tells_poses_that_leave_out_the_parallax():
     assert bad["cameras"] < good["cameras"] - 0.3
     none = track_support(xy[:, :5], vis[:, :5], Ks, T, min_depth=1.0)  # too few tracks per pair
     assert none["cameras"] is None and none["fundamental"] is None and none["pairs"] == []
+
+
+def _tracks_of(X_of_t, poses):
+    """[N, K, 2] projections of the points X_of_t(t) [K, 3] and visibility (in front)."""
+    xy, vis = [], []
+    for t, T in enumerate(poses):
+        x, z = _project(T, X_of_t(t))
+        xy.append(x)
+        vis.append(z > 0)
+    return np.stack(xy), np.stack(vis)
+
+
+def test_static_point_residual_tells_slow_drift_from_static_points():
+    """Static points fit exactly; a point moving along the camera's translation fits exactly too (a
+    static point at another depth); one moving across it drifts from every static point."""
+    rng = np.random.default_rng(1)
+    n = 24
+    step = np.array([0.03, 0.0, 0.0])  # the camera moves along x
+    poses = [_pose([0, 0.004 * t, 0], -step * t) for t in range(n)]  # a slight turn as well
+    X = np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(3, 6, 50)]
+
+    def sideways(t):
+        return X + np.array([0.0, 0.004, 0.0]) * t**1.5  # down, speeding up
+
+    K_all = np.repeat(K[None], n, 0)
+    T_all = np.stack(poses)
+    xy, vis = _tracks_of(lambda t: X, poses)
+    r = static_point_residual(xy, vis, K_all, T_all, min_depth=1.0)
+    assert np.nanmax(r) < 0.05
+    # pure translation, the object moving with the camera at half its speed
+    poses_t = [_pose([0, 0, 0], -step * t) for t in range(n)]
+    xy, vis = _tracks_of(lambda t: X + 0.5 * step * t, poses_t)
+    r = static_point_residual(xy, vis, K_all, np.stack(poses_t), min_depth=1.0)
+    assert np.nanmax(r) < 0.05
+    xy, vis = _tracks_of(sideways, poses)
+    r = static_point_residual(xy, vis, K_all, T_all, min_depth=1.0)
+    assert np.nanmin(r) > 1.0
+    # a track seen in one frame has no residual; points at infinity under a pure rotation fit
+    vis1 = vis.copy()
+    vis1[1:, 0] = False
+    assert np.isnan(static_point_residual(xy, vis1, K_all, T_all, min_depth=1.0)[0])
+    rot = [_pose([0, 0.01 * t, 0], [0, 0, 0]) for t in range(n)]
+    xy, vis = _tracks_of(lambda t: X * 1e6, rot)
+    r = static_point_residual(xy, vis, K_all, np.stack(rot), min_depth=1.0)
+    assert np.nanmax(r[np.isfinite(r)]) < 0.05

@@ -240,3 +240,18 @@ def test_never_seen_is_the_background_that_no_frame_shows():
     hidden, masks = moving.never_seen(), moving.video.gt_masks
     assert masks.any() and not (hidden & ~masks).any()
     assert hidden.sum() < 0.5 * masks.sum()
+
+
+def test_object_static_fit_is_large_under_a_still_camera():
+    """With a still camera a static point stays put, so a moving object is as far from one as it
+    moves; one value per object of info["objects"]."""
+    fits = []
+    for seed in (0, 1):
+        clip = make_clip(
+            seed, camera_motion="static", num_objects=2, object_speed_range=(4.0, 6.0),
+            object_size_range=(0.3, 0.4), **{**SMALL, "num_frames": 10},
+        )
+        fit = clip.object_static_fit(step=4)
+        assert len(fit) == len(clip.info["objects"])
+        fits += [f for f in fit if f is not None]
+    assert fits and min(fits) > 2.0
