@@ -11,6 +11,7 @@ results are rewritten after every sequence, so an interrupted run keeps what it 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 import traceback
@@ -156,7 +157,13 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
             for label, masks in (("none", None), ("gt", clip.video.gt_masks)):
                 t0 = time.process_time()
                 cfg = CameraConfig(num_threads=args.threads, min_points=300)
-                cams, _ = estimate_cameras(clip.video, cfg, masks=masks)
+                # the tracks for the track paths; the refinement on them is measured below
+                cams, _ = estimate_cameras(
+                    clip.video,
+                    dataclasses.replace(cfg, track_ba=dataclasses.replace(cfg.track_ba, enabled=False)),
+                    masks=masks,
+                    tracks=tracks,
+                )
                 err = camera_errors(cams, clip.cameras)
                 row[f"masks_{label}"] = {
                     "path": cams.info["path"],

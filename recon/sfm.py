@@ -28,6 +28,11 @@ straight to ``rotation_only``. When no path passes, the first model that failed 
 count (at least ``min_points_fallback`` points: a small image has few features) is used before the
 rotation-only fallback, with a warning in ``Cameras.info``.
 
+Given the dense tracks (``estimate_cameras(..., tracks=)``), the paths in ``track_paths`` are tried
+once more before those fallbacks, with a subsample of the tracks as COLMAP's keypoints and matches
+instead of SIFT (``tracks_fixed_focal`` etc.): low-texture or small footage gives a few hundred SIFT
+features per frame, too few for any path, while the flow-based tracks cover the image.
+
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
 first camera with the median point depth scaled to 1. Given the dense tracks, the poses of a
@@ -64,10 +69,14 @@ from recon.pose_checks import (
 )
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
 from recon.track_ba import TrackBAConfig, refine_with_tracks
+from recon.tracks import pixels_at_tracks
 from recon.types import Cameras, SparsePoints, Tracks, Video
 
 PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
-SFM_PATHS = ("incremental", "fixed_focal", "global")  # the paths that triangulate points
+COLMAP_PATHS = ("incremental", "fixed_focal", "global")
+# the COLMAP paths run on the dense tracks instead of SIFT matches (CameraConfig.track_paths)
+TRACK_PATHS = tuple(f"tracks_{p}" for p in COLMAP_PATHS)
+SFM_PATHS = COLMAP_PATHS + TRACK_PATHS  # the paths that triangulate points
 
 
 @dataclass
@@ -87,6 +96,10 @@ class CameraConfig:
     overlap: int = 10  # sequential matching: each frame is matched with this many next frames
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
+    # COLMAP paths tried again on the dense tracks (when given) if no SIFT path passes, before the
+    # fallbacks; () = never. Each takes about a minute on 24 frames of 320x180 on one core.
+    track_paths: tuple[str, ...] = ("fixed_focal",)
+    track_keypoints: int = 3000  # tracks (seen in 3+ frames) drawn as keypoints for those paths
     seed: int = 0
     num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
     pinhole: bool = True  # re-adjust the accepted model with zero distortion (K-only cameras)
@@ -111,7 +124,8 @@ class CameraConfig:
 
 
 class CameraBackend(Protocol):
-    """Anything that turns a video into cameras + sparse points."""
+    """Anything that turns a video into cameras + sparse points. A backend with a ``tracks``
+    attribute gets the video's dense tracks there (or None) before ``estimate`` is called."""
 
     def estimate(
         self,
@@ -158,11 +172,16 @@ def estimate_cameras(
     unknown = [p for p in cfg.paths if p not in PATHS]
     if unknown or not cfg.paths:
         raise ValueError(f"CameraConfig.paths: unknown {unknown}; choose from {list(PATHS)}")
+    unknown = [p for p in cfg.track_paths if p not in COLMAP_PATHS]
+    if unknown:
+        raise ValueError(f"CameraConfig.track_paths: unknown {unknown}; choose from {list(COLMAP_PATHS)}")
     if cfg.backend not in _BACKENDS:
         raise ValueError(
             f"CameraConfig.backend {cfg.backend!r} is not registered; available: {sorted(_BACKENDS)}"
         )
     backend = _BACKENDS[cfg.backend]()
+    if hasattr(backend, "tracks"):
+        backend.tracks = tracks
     t0 = time.process_time()
     with _workdir(workdir) as wd:
         cams, pts = backend.estimate(video, cfg, masks=masks, workdir=wd, progress=progress)
@@ -425,6 +444,8 @@ def _bundle_adjust(rec, options, verbose: bool = False) -> None:
 class ColmapBackend:
     """pycolmap on the CPU, with the fallback chain and checks of the module docstring."""
 
+    tracks: Tracks | None = None  # dense tracks for the track paths (set by estimate_cameras)
+
     def estimate(
         self,
         video: Video,
@@ -471,60 +492,71 @@ class ColmapBackend:
                 info["focal_guess"]["focal_px"] if colmap_paths else 0.0
             )
             prior = 1.2 * max(video.width, video.height)
-            for path in colmap_paths:
-                # (seed, focal length in the database) of each run of this path
-                if path == "incremental":
-                    runs = [(cfg.seed + k, start_focal) for k in range(cfg.incremental_seeds)]
-                elif (
-                    path == "fixed_focal"
-                    and not cfg.fixed_focal
-                    and abs(start_focal / prior - 1) > 0.1
-                ):
-                    runs = [(cfg.seed, start_focal), (cfg.seed, prior)]  # estimate, then prior
-                else:
-                    runs = [(cfg.seed, start_focal)]
-                for seed, focal in runs:
-                    t0 = time.process_time()
-                    bar.set_postfix_str(path)
-                    self._set_fixed_focal(workdir / "database.db", focal)
-                    try:
-                        model = self._map(video, cfg, workdir, path, seed)
-                    except RuntimeError as e:
-                        attempts.append(
-                            {
-                                "path": path,
-                                "seed": seed,
-                                "start_focal_px": focal,
-                                "passed": False,
-                                "reasons": [str(e)],
-                                "cpu_s": time.process_time() - t0,
-                            }
-                        )
-                        continue
-                    figures, reasons = check_model(model, video, cfg, masks)
-                    attempt = {
-                        "path": path,
-                        "seed": seed,
-                        "start_focal_px": focal,
-                        **figures,
-                        "passed": not reasons,
-                        "reasons": reasons,
-                    }
-                    attempt["cpu_s"] = time.process_time() - t0
-                    attempts.append(attempt)
-                    few_points_only = len(reasons) == 1 and len(model.points) < cfg.min_points
-                    if few_points_only and len(model.points) >= cfg.min_points_fallback and near is None:
-                        near = (model, path, figures)
-                    if not reasons:
-                        bar.close()
-                        info["reason"] = "passed all checks" + (
-                            ""
-                            if path == colmap_paths[0]
-                            else f" after {len(attempts) - 1} failed attempt(s)"
-                        )
-                        info["checks"] = figures
-                        return finish(model, video, path, {**info, **figures})
-                bar.update(1)
+
+            def try_paths(paths: list[str], db_name: str, prefix: str):
+                """Map with each path (and its runs) until a model passes; its result or None."""
+                nonlocal near
+                for base in paths:
+                    path = prefix + base
+                    # (seed, focal length in the database) of each run of this path
+                    if base == "incremental":
+                        runs = [(cfg.seed + k, start_focal) for k in range(cfg.incremental_seeds)]
+                    elif (
+                        base == "fixed_focal"
+                        and not cfg.fixed_focal
+                        and abs(start_focal / prior - 1) > 0.1
+                    ):
+                        runs = [(cfg.seed, start_focal), (cfg.seed, prior)]  # estimate, then prior
+                    else:
+                        runs = [(cfg.seed, start_focal)]
+                    for seed, focal in runs:
+                        t0 = time.process_time()
+                        bar.set_postfix_str(path)
+                        self._set_fixed_focal(workdir / db_name, focal)
+                        try:
+                            model = self._map(video, cfg, workdir, base, seed, db_name=db_name, label=path)
+                        except RuntimeError as e:
+                            attempts.append(
+                                {
+                                    "path": path,
+                                    "seed": seed,
+                                    "start_focal_px": focal,
+                                    "passed": False,
+                                    "reasons": [str(e)],
+                                    "cpu_s": time.process_time() - t0,
+                                }
+                            )
+                            continue
+                        figures, reasons = check_model(model, video, cfg, masks)
+                        attempt = {
+                            "path": path,
+                            "seed": seed,
+                            "start_focal_px": focal,
+                            **figures,
+                            "passed": not reasons,
+                            "reasons": reasons,
+                        }
+                        attempt["cpu_s"] = time.process_time() - t0
+                        attempts.append(attempt)
+                        few_points_only = len(reasons) == 1 and len(model.points) < cfg.min_points
+                        if few_points_only and len(model.points) >= cfg.min_points_fallback and near is None:
+                            near = (model, path, figures)
+                        if not reasons:
+                            info["reason"] = "passed all checks" + (
+                                "" if len(attempts) == 1 else f" after {len(attempts) - 1} failed attempt(s)"
+                            )
+                            info["checks"] = figures
+                            return finish(model, video, path, {**info, **figures})
+                    bar.update(1)
+                return None
+
+            result = try_paths(colmap_paths, "database.db", "") if colmap_paths else None
+            if result is None and colmap_paths and cfg.track_paths and self.tracks is not None:
+                info["track_keypoints"] = self._track_database(video, cfg, masks, workdir)
+                result = try_paths(list(cfg.track_paths), "tracks.db", "tracks_")
+            if result is not None:
+                bar.close()
+                return result
         bar.close()
         if near is not None:
             model, path, figures = near
@@ -649,6 +681,56 @@ class ColmapBackend:
             str(db), matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
 
+    def _track_database(
+        self, video: Video, cfg: CameraConfig, masks: np.ndarray | None, wd: Path
+    ) -> dict[str, int]:
+        """``wd/tracks.db``: the SIFT database's camera and images, with a random subsample of the
+        dense tracks (seen in 3+ frames, outside the grown masks when known) as the keypoints and
+        the tracks seen in both frames of each sequential pair as its matches, verified by COLMAP
+        as the SIFT matches are."""
+        import shutil
+
+        import pycolmap
+
+        n, H, W = video.frames.shape[:3]
+        xy, vis = self.tracks.xy, self.tracks.visible.copy()
+        if xy.shape[:2] != vis.shape or len(xy) != n:
+            raise ValueError(f"tracks {xy.shape[:2]} do not match the video's {n} frames")
+        if masks is not None:
+            grown = dilate_masks(masks, cfg.mask_dilate_px, "square")
+            u, v = pixels_at_tracks(xy, W, H)
+            vis &= ~grown[np.arange(n)[:, None], v, u]
+        candidates = np.flatnonzero(vis.sum(0) >= 3)
+        rng = np.random.default_rng(cfg.seed)
+        keep = np.sort(rng.choice(candidates, min(cfg.track_keypoints, len(candidates)), replace=False))
+        db_path = wd / "tracks.db"
+        shutil.copyfile(wd / "database.db", db_path)
+        index = np.full((n, len(keep)), -1, np.int64)  # keypoint index of each kept track per frame
+        pairs = []
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            ids = {int(Path(im.name).stem): im.image_id for im in db.read_all_images()}
+            db.clear_two_view_geometries()
+            db.clear_matches()
+            db.clear_descriptors()
+            db.clear_keypoints()
+            for i in range(n):
+                seen = vis[i, keep]
+                index[i, seen] = np.arange(int(seen.sum()))
+                db.write_keypoints(ids[i], np.ascontiguousarray(xy[i, keep[seen]], np.float32))
+            for i in range(n):
+                for j in range(i + 1, min(n, i + 1 + cfg.overlap)):
+                    both = (index[i] >= 0) & (index[j] >= 0)
+                    if both.sum() >= 15:
+                        m = np.stack([index[i, both], index[j, both]], 1).astype(np.uint32)
+                        db.write_matches(ids[i], ids[j], m)
+                        pairs.append(f"{i:05d}.png {j:05d}.png\n")
+        finally:
+            db.close()
+        (wd / "track_pairs.txt").write_text("".join(pairs))
+        pycolmap.verify_matches(str(db_path), str(wd / "track_pairs.txt"), pycolmap.TwoViewGeometryOptions())
+        return {"tracks": len(keep), "pairs": len(pairs)}
+
     def _focal_guess(self, db_path: Path, video: Video, cfg: CameraConfig) -> dict[str, Any]:
         """Focal length from COLMAP's verified two-view geometries: the fundamental matrices of
         the general pairs when they dominate (a translating camera), else the homographies of
@@ -713,14 +795,26 @@ class ColmapBackend:
         finally:
             db.close()
 
-    def _map(self, video: Video, cfg: CameraConfig, wd: Path, path: str, seed: int) -> Model:
+    def _map(
+        self,
+        video: Video,
+        cfg: CameraConfig,
+        wd: Path,
+        path: str,
+        seed: int,
+        *,
+        db_name: str = "database.db",
+        label: str | None = None,
+    ) -> Model:
+        """Map with one of COLMAP_PATHS on ``wd/db_name``; the model goes to ``wd/sparse_<label>_<seed>``."""
         import pycolmap
 
-        db, img_dir = wd / "database.db", wd / "images"
-        out = wd / f"sparse_{path}_{seed}"
+        db, img_dir = wd / db_name, wd / "images"
+        label = label or path
+        out = wd / f"sparse_{label}_{seed}"
         k = 1
         while out.exists():  # a path run again (another start focal length) keeps its own model
-            out, k = wd / f"sparse_{path}_{seed}_{k}", k + 1
+            out, k = wd / f"sparse_{label}_{seed}_{k}", k + 1
         out.mkdir(parents=True, exist_ok=True)
         fixed = path == "fixed_focal"
         if path in ("incremental", "fixed_focal"):

@@ -197,6 +197,38 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
     assert cams.info["path"] == "rotation_only"
 
 
+def test_dense_tracks_rescue_footage_with_too_few_sift_features():
+    """With SIFT capped at 40 features a frame no SIFT path registers the clip; the same paths on
+    the dense tracks (exact ones here) do, and recover the cameras."""
+    from recon.synthetic import make_clip
+    from recon.types import Tracks
+
+    clip = make_clip(
+        1, camera_motion="orbit", num_frames=10, photo_prob=1.0, focal_range=(0.6, 1.0),
+        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0, width=240, height=144,
+    )
+    ys, xs = np.mgrid[1:144:3, 1:240:3]
+    queries = np.concatenate(
+        [np.stack([np.full(xs.size, f), xs.ravel() + 0.5, ys.ravel() + 0.5], 1) for f in (0, 5, 9)]
+    )
+    tracks, _ = clip.gt_tracks(queries.astype(float))
+    cfg = CameraConfig(
+        num_threads=1, max_features=40, sift_low_peak_threshold=0.0067, incremental_seeds=1,
+        paths=("incremental", "rotation_only"), min_points=300, track_keypoints=1500,
+    )
+    cams, _ = estimate_cameras(clip.video, cfg, tracks=Tracks(tracks.xy, tracks.visible))
+    assert cams.info["path"] == "tracks_fixed_focal", cams.info["attempts"]
+    assert cams.info["attempts"][0]["path"] == "incremental" and not cams.info["attempts"][0]["passed"]
+    assert cams.info["track_keypoints"]["tracks"] == 1500
+    err = camera_errors(cams, clip.cameras)
+    assert err["rot_err_deg_median"] <= 1.0 and err["tdir_err_deg_median"] <= 5.0, err
+    # without tracks (or with the track paths off) the fallback is taken
+    cams, _ = estimate_cameras(clip.video, cfg)
+    assert cams.info["path"] == "rotation_only"
+    with pytest.raises(ValueError, match="track_paths: unknown"):
+        estimate_cameras(clip.video, dataclasses.replace(cfg, track_paths=("rotation_only",)))
+
+
 def test_colmap_then_opencv_png_import_order():
     """pycolmap loaded before OpenCV breaks cv2's PNG writer; our modules load OpenCV first."""
     import subprocess
