@@ -31,7 +31,9 @@ rotation-only fallback, with a warning in ``Cameras.info``.
 Given the dense tracks (``estimate_cameras(..., tracks=)``), the paths in ``track_paths`` are tried
 once more before those fallbacks, with a subsample of the tracks as COLMAP's keypoints and matches
 instead of SIFT (``tracks_fixed_focal`` etc.): low-texture or small footage gives a few hundred SIFT
-features per frame, too few for any path, while the flow-based tracks cover the image.
+features per frame, too few for any path, while the flow-based tracks cover the image. A track
+path's model must pass one more check: its poses must explain nearly as much of the tracks as
+fundamental matrices fitted to them (``recon.pose_checks.track_support``, ``track_path_max_gap``).
 
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
@@ -66,6 +68,7 @@ from recon.pose_checks import (
     flow_matches,
     min_scene_depth,
     static_consistency,
+    track_support_of,
 )
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
 from recon.track_ba import TrackBAConfig, refine_with_tracks
@@ -100,6 +103,11 @@ class CameraConfig:
     # fallbacks; () = never. Each takes about a minute on 24 frames of 320x180 on one core.
     track_paths: tuple[str, ...] = ("fixed_focal",)
     track_keypoints: int = 3000  # tracks (seen in 3+ frames) drawn as keypoints for those paths
+    # a track path's model must also explain the tracks nearly as well as fundamental matrices
+    # fitted to them: a share of the tracks (track_support) at most this much lower. On random
+    # clips with half the pixels moving, models that passed the other checks with rotations
+    # 20 deg off fell 0.6-0.7 short; demo seeds 4 and 6, 0.03 and 0.08
+    track_path_max_gap: float = 0.2
     seed: int = 0
     num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
     pinhole: bool = True  # re-adjust the accepted model with zero distortion (K-only cameras)
@@ -528,6 +536,8 @@ class ColmapBackend:
                             )
                             continue
                         figures, reasons = check_model(model, video, cfg, masks)
+                        if prefix == "tracks_" and model.registered.sum() >= 2:
+                            reasons += self._track_support_check(model, cfg, figures)
                         attempt = {
                             "path": path,
                             "seed": seed,
@@ -680,6 +690,19 @@ class ColmapBackend:
         pycolmap.match_sequential(
             str(db), matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+
+    def _track_support_check(self, model: Model, cfg: CameraConfig, figures: dict) -> list[str]:
+        """track_support of a model (recorded in ``figures``); the reason it fails, if it does."""
+        T = interpolate_poses(model.T, model.registered)
+        support = track_support_of(self.tracks.xy, self.tracks.visible, model.K, T, model.points.xyz)
+        figures["track_support"] = {k: support[k] for k in ("cameras", "fundamental")}
+        cam, fund = support["cameras"], support["fundamental"]
+        if cam is None or fund is None or fund - cam > cfg.track_path_max_gap:
+            return [
+                f"the poses explain {cam} of the tracks against {fund} for fitted fundamental "
+                f"matrices (gap > {cfg.track_path_max_gap})"
+            ]
+        return []
 
     def _track_database(
         self, video: Video, cfg: CameraConfig, masks: np.ndarray | None, wd: Path

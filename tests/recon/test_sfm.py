@@ -220,11 +220,18 @@ def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     assert cams.info["path"] == "tracks_fixed_focal", cams.info["attempts"]
     assert cams.info["attempts"][0]["path"] == "incremental" and not cams.info["attempts"][0]["passed"]
     assert cams.info["track_keypoints"]["tracks"] == 1500
+    support = cams.info["attempts"][-1]["track_support"]
+    assert support["fundamental"] - support["cameras"] <= cfg.track_path_max_gap
     err = camera_errors(cams, clip.cameras)
     assert err["rot_err_deg_median"] <= 1.0 and err["tdir_err_deg_median"] <= 5.0, err
-    # without tracks (or with the track paths off) the fallback is taken
+    # without tracks, or when the model must explain more of the tracks than fitted fundamental
+    # matrices do, the fallback is taken
     cams, _ = estimate_cameras(clip.video, cfg)
     assert cams.info["path"] == "rotation_only"
+    strict = dataclasses.replace(cfg, track_path_max_gap=-1.0)
+    cams, _ = estimate_cameras(clip.video, strict, tracks=Tracks(tracks.xy, tracks.visible))
+    assert cams.info["path"] == "rotation_only"
+    assert any("fundamental" in r for a in cams.info["attempts"] for r in a["reasons"])
     with pytest.raises(ValueError, match="track_paths: unknown"):
         estimate_cameras(clip.video, dataclasses.replace(cfg, track_paths=("rotation_only",)))
 
