@@ -106,7 +106,7 @@ class CameraConfig:
     # a track path's model must also explain the tracks nearly as well as fundamental matrices
     # fitted to them: a share of the tracks (track_support) at most this much lower. On random
     # clips with half the pixels moving, models that passed the other checks with rotations
-    # 20 deg off fell 0.6-0.7 short; demo seeds 4 and 6, 0.03 and 0.08
+    # 20 deg off fell 0.6-0.7 short; demo seeds 4 and 6, 0.05 and 0.09
     track_path_max_gap: float = 0.2
     seed: int = 0
     num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
