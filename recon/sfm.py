@@ -28,10 +28,11 @@ straight to ``rotation_only``. When no path passes, the first model that failed 
 count (at least ``min_points_fallback`` points: a small image has few features) is used before the
 rotation-only fallback, with a warning in ``Cameras.info``.
 
-Given the dense tracks (``estimate_cameras(..., tracks=)``), the paths in ``track_paths`` are tried
-once more before those fallbacks, with a subsample of the tracks as COLMAP's keypoints and matches
-instead of SIFT (``tracks_fixed_focal`` etc.): low-texture or small footage gives a few hundred SIFT
-features per frame, too few for any path, while the flow-based tracks cover the image. A track
+Given the dense tracks (``estimate_cameras(..., tracks=)``), when no model failed only the point
+count, the paths in ``track_paths`` are tried once more before the rotation-only fallback, with a
+subsample of the tracks as COLMAP's keypoints and matches instead of SIFT (``tracks_fixed_focal``
+etc.): low-texture or small footage gives a few hundred SIFT features per frame, too few for any
+path, while the flow-based tracks cover the image. A track
 path's model must pass one more check: its poses must explain nearly as much of the tracks as
 fundamental matrices fitted to them (``recon.pose_checks.track_support``, ``track_path_max_gap``).
 
@@ -99,8 +100,8 @@ class CameraConfig:
     overlap: int = 10  # sequential matching: each frame is matched with this many next frames
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
-    # COLMAP paths tried again on the dense tracks (when given) if no SIFT path passes, before the
-    # fallbacks; () = never. Each takes about a minute on 24 frames of 320x180 on one core.
+    # COLMAP paths tried again on the dense tracks (when given) if no SIFT path passes and none
+    # failed only the point count, before the rotation-only fallback; () = never. Each takes about a minute on 24 frames of 320x180 on one core.
     track_paths: tuple[str, ...] = ("fixed_focal",)
     track_keypoints: int = 3000  # tracks (seen in 3+ frames) drawn as keypoints for those paths
     # a track path's model must also explain the tracks nearly as well as fundamental matrices
@@ -561,7 +562,9 @@ class ColmapBackend:
                 return None
 
             result = try_paths(colmap_paths, "database.db", "") if colmap_paths else None
-            if result is None and colmap_paths and cfg.track_paths and self.tracks is not None:
+            # after the SIFT paths, when none of them left a model short only of points (on demo
+            # seeds 8 and 10 those beat the track path: 0.64 and 0.32 deg against 1.76 and 1.07)
+            if result is None and near is None and colmap_paths and cfg.track_paths and self.tracks is not None:
                 info["track_keypoints"] = self._track_database(video, cfg, masks, workdir)
                 result = try_paths(list(cfg.track_paths), "tracks.db", "tracks_")
             if result is not None:
