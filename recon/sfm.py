@@ -32,9 +32,9 @@ Given the dense tracks (``estimate_cameras(..., tracks=)``), when no model faile
 count, the paths in ``track_paths`` are tried once more before the rotation-only fallback, with a
 subsample of the tracks as COLMAP's keypoints and matches instead of SIFT (``tracks_fixed_focal``
 etc.): low-texture or small footage gives a few hundred SIFT features per frame, too few for any
-path, while the flow-based tracks cover the image. A track
-path's model must pass one more check: its poses must explain nearly as much of the tracks as
-fundamental matrices fitted to them (``recon.pose_checks.track_support``, ``track_path_max_gap``).
+path, while the flow-based tracks cover the image. A track path's model must pass one more check:
+its poses must explain nearly as much of the tracks as fundamental matrices fitted to them
+(``recon.pose_checks.track_support``, ``track_path_max_gap``).
 
 The accepted model is re-adjusted as a pinhole camera (radial distortion set to 0: downstream
 stages use ``K`` only), unregistered frames get interpolated poses, and the world frame is the
@@ -73,7 +73,7 @@ from recon.pose_checks import (
 )
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
 from recon.track_ba import TrackBAConfig, refine_with_tracks
-from recon.tracks import pixels_at_tracks
+from recon.tracks import masks_at_tracks
 from recon.types import Cameras, SparsePoints, Tracks, Video
 
 PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
@@ -101,7 +101,8 @@ class CameraConfig:
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
     # COLMAP paths tried again on the dense tracks (when given) if no SIFT path passes and none
-    # failed only the point count, before the rotation-only fallback; () = never. Each takes about a minute on 24 frames of 320x180 on one core.
+    # failed only the point count, before the rotation-only fallback; () = never. Each takes
+    # 14-71 CPU-s on 24 frames of 320x180 (demo seeds 4 and 6)
     track_paths: tuple[str, ...] = ("fixed_focal",)
     track_keypoints: int = 3000  # tracks (seen in 3+ frames) drawn as keypoints for those paths
     # a track path's model must also explain the tracks nearly as well as fundamental matrices
@@ -718,14 +719,12 @@ class ColmapBackend:
 
         import pycolmap
 
-        n, H, W = video.frames.shape[:3]
+        n = len(video)
         xy, vis = self.tracks.xy, self.tracks.visible.copy()
         if xy.shape[:2] != vis.shape or len(xy) != n:
             raise ValueError(f"tracks {xy.shape[:2]} do not match the video's {n} frames")
         if masks is not None:
-            grown = dilate_masks(masks, cfg.mask_dilate_px, "square")
-            u, v = pixels_at_tracks(xy, W, H)
-            vis &= ~grown[np.arange(n)[:, None], v, u]
+            vis &= ~masks_at_tracks(dilate_masks(masks, cfg.mask_dilate_px, "square"), xy, vis)
         candidates = np.flatnonzero(vis.sum(0) >= 3)
         rng = np.random.default_rng(cfg.seed)
         keep = np.sort(rng.choice(candidates, min(cfg.track_keypoints, len(candidates)), replace=False))
