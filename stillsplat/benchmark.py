@@ -16,7 +16,7 @@ import argparse
 import html
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -180,6 +180,11 @@ def run_benchmark(
     quiet: bool = True,
     jobs: int = 1,
 ) -> dict:
+    # the runs get absolute paths: a Ray worker (on another machine, or started in another folder)
+    # need not share this process's working directory
+    out = Path(out).resolve()
+    specs = [replace(s, path=str(Path(s.path).resolve())) for s in specs]
+    config = str(Path(preset).resolve())
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     per_seq: dict[str, dict] = {}
@@ -198,7 +203,7 @@ def run_benchmark(
         env = {"PYTHONPATH": str(ROOT)}
         refs = {
             s.name: remote.options(runtime_env={"env_vars": env}).remote(
-                s, out / "runs" / s.name, preset, overrides, quiet
+                s, out / "runs" / s.name, config, overrides, quiet
             )
             for s in specs
         }
@@ -214,7 +219,7 @@ def run_benchmark(
             jobs, mp_context=mp.get_context("spawn"), initializer=_one_thread
         ) as pool:
             futures = {
-                s.name: pool.submit(run_sequence, s, out / "runs" / s.name, preset, overrides, quiet)
+                s.name: pool.submit(run_sequence, s, out / "runs" / s.name, config, overrides, quiet)
                 for s in specs
             }
             for name, fut in futures.items():
@@ -222,7 +227,7 @@ def run_benchmark(
                 _print_sequence(name, per_seq[name])
     else:
         for s in specs:
-            per_seq[s.name] = run_sequence(s, out / "runs" / s.name, preset, overrides, quiet)
+            per_seq[s.name] = run_sequence(s, out / "runs" / s.name, config, overrides, quiet)
             _print_sequence(s.name, per_seq[s.name])
     results = {
         "mean": mean_results(per_seq),

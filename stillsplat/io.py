@@ -64,6 +64,27 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp)
 
 
+def remove_leftovers(folder: str | Path) -> list[Path]:
+    """Delete what killed writers left under ``folder``: the temporary files and folders of
+    :func:`atomic_path` and :func:`atomic_dir` (``.NAME.*.tmp``) and the previous folder that
+    :func:`atomic_dir` had set aside (``.NAME.old``). Returns what was removed. Only for a folder
+    that no other process is writing to."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    found = [p for pattern in (".*.tmp", ".*.old") for p in folder.rglob(pattern)]
+    removed = []
+    for p in sorted(found, key=lambda q: len(q.parts)):  # a leftover folder takes its contents along
+        if not os.path.lexists(p):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+        removed.append(p)
+    return removed
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)

@@ -47,6 +47,7 @@ from stillsplat.io import (
     atomic_write_image,
     atomic_write_json,
     read_json,
+    remove_leftovers,
 )
 from stillsplat.stages import StageRunner, fingerprint
 
@@ -170,6 +171,9 @@ class Pipeline:
     def run(self) -> dict:
         warm_up_threads()  # before any stage's torch work (stillsplat/cputhreads.py)
         self.out.mkdir(parents=True, exist_ok=True)
+        leftovers = remove_leftovers(self.out)
+        if leftovers:
+            self._log(f"[out] removed {len(leftovers)} temporary file(s) of an interrupted run")
         save_config(self.cfg, self.out / "config.yaml")
         video = self.stage_frames()
         if self.cfg.masks == "gt" and video.gt_masks is None:
@@ -475,7 +479,9 @@ class Pipeline:
                     {**cams.info, "pose_refined": True},
                 )
                 refined.scaled(video.width, video.height).save(self.out / "cameras_refined.json")
-            ckpt.unlink(missing_ok=True)
+            # with it go the checkpoints that interrupted runs with other settings left behind
+            for stale in [ckpt, *ckpt.parent.glob("train-*.pt")]:
+                stale.unlink(missing_ok=True)
             return {
                 "gaussians": int(res.params["means"].shape[0]),
                 "init_gaussians": int(params["means"].shape[0]),

@@ -3,7 +3,14 @@ import json
 import numpy as np
 import pytest
 
-from stillsplat.io import atomic_dir, atomic_path, atomic_write_image, atomic_write_json, read_json
+from stillsplat.io import (
+    atomic_dir,
+    atomic_path,
+    atomic_write_image,
+    atomic_write_json,
+    read_json,
+    remove_leftovers,
+)
 
 
 def test_atomic_path_keeps_old_file_on_error(tmp_path):
@@ -57,3 +64,24 @@ def test_outputs_get_normal_permissions(tmp_path):
     with atomic_dir(tmp_path / "d") as tmp:
         (tmp / "x").write_text("1")
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~mask
+
+
+def test_remove_leftovers_of_killed_writers(tmp_path):
+    # what a process killed inside atomic_path / atomic_dir leaves behind, beside real outputs
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / ".train-ab.pt.x1y2.tmp").write_bytes(b"half a checkpoint")
+    (tmp_path / ".renders.k3j4.tmp").mkdir()
+    (tmp_path / ".renders.k3j4.tmp" / "00000.png").write_bytes(b"png")
+    (tmp_path / ".renders.k3j4.tmp" / ".00001.png.q.tmp").write_bytes(b"p")
+    (tmp_path / ".masks.old").mkdir()
+    keep = [tmp_path / "metrics.json", tmp_path / "cache" / "train-ab.pt", tmp_path / "renders" / "00000.png"]
+    for k in keep:
+        k.parent.mkdir(exist_ok=True)
+        k.write_bytes(b"kept")
+    removed = remove_leftovers(tmp_path)
+    assert {p.name for p in removed} == {".train-ab.pt.x1y2.tmp", ".renders.k3j4.tmp", ".masks.old"}
+    assert sorted(p for p in tmp_path.rglob("*") if p.is_file()) == sorted(keep)
+    assert remove_leftovers(tmp_path) == [] and remove_leftovers(tmp_path / "absent") == []
+    with atomic_path(tmp_path / "a.txt") as tmp:  # what a finished writer leaves is its output only
+        tmp.write_text("a")
+    assert remove_leftovers(tmp_path) == [] and (tmp_path / "a.txt").read_text() == "a"

@@ -82,9 +82,13 @@ def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsy
     log = capsys.readouterr().out
     assert "[cameras] reusing" in log and "[splat] reusing" in log
     assert (tmp_path / "out" / "gaussians.ply").read_bytes() == before
+    stale = tmp_path / "out" / "cache" / "train-0123456789ab.pt"  # an interrupted run's, other settings
+    stale.parent.mkdir(exist_ok=True)
+    stale.write_bytes(b"x")
     run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt", "splat.train.iterations=20"))
     log = capsys.readouterr().out
     assert "[depth] reusing" in log and "[splat] running" in log
+    assert not list(stale.parent.glob("train-*.pt"))  # a finished training leaves no checkpoint
 
 
 def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
@@ -182,9 +186,13 @@ def test_interrupted_run_resumes(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "gaussians.ply").exists()
+    # what a kill inside a write leaves (the kill above may or may not have hit one)
+    leftover = out / "cache" / ".train-0123.pt.a1b2.tmp"
+    leftover.write_bytes(b"half a checkpoint")
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     resumed = load_ply(out / "gaussians.ply")
+    assert not leftover.exists() and not list(out.rglob(".*.tmp"))
     stages = json.loads((out / "stages.json").read_text())
     info = stages["splat"]["info"]
     assert info["resumed_from_step"] >= 10 and info["train_wall_s"] > 0  # it continued the checkpoint

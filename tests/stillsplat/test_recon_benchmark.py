@@ -58,6 +58,30 @@ def test_recon_benchmark_locally_writes_results_and_reports(tmp_path):
     assert any(out.rglob("*.png"))
 
 
+def test_recon_benchmark_gives_its_runs_absolute_paths(tmp_path, monkeypatch):
+    # Ray workers, on another machine or started in another folder, do not share the caller's
+    # working directory: relative scene, output and preset paths must reach them resolved
+    import stillsplat.benchmark as bench
+
+    seen = []
+
+    def fake_run(spec, out, preset, overrides, quiet=True):
+        seen.append((spec.path, out, preset))
+        figures = {"psnr": 30.0, "ssim": 0.9}
+        return {"pred_vs_gt": figures, "none_vs_gt": figures, "static_psnr": {m: 30.0 for m in bench.RUNS}, "timing": {}}
+
+    monkeypatch.setattr(bench, "run_sequence", fake_run)
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "p.yaml").write_text("{}\n")
+    monkeypatch.chdir(tmp_path)
+    results = run_benchmark([SceneSpec("a", "scenes/a")], Path("bench"), "configs/p.yaml", [])
+    (path, out, preset), = seen
+    assert path == str(tmp_path / "scenes" / "a") and out == tmp_path / "bench" / "runs" / "a"
+    assert preset == str(tmp_path / "configs" / "p.yaml")
+    assert results["preset"] == "configs/p.yaml"  # reported as given
+    assert (tmp_path / "bench" / "results.json").is_file()
+
+
 @pytest.mark.slow
 def test_recon_benchmark_as_ray_tasks(tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is optional: pip install 'stillsplat[ray]'")
