@@ -9,6 +9,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -64,23 +65,29 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp)
 
 
+# the names atomic_path / atomic_dir give their temporary files and folders (mkstemp / mkdtemp
+# add 8 characters of [a-z0-9_]), and the folder atomic_dir sets aside
+_LEFTOVER = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+_SET_ASIDE = re.compile(r"^\..+\.old$")
+
+
 def remove_leftovers(folder: str | Path) -> list[Path]:
-    """Delete what killed writers left under ``folder``: the temporary files and folders of
-    :func:`atomic_path` and :func:`atomic_dir` (``.NAME.*.tmp``) and the previous folder that
-    :func:`atomic_dir` had set aside (``.NAME.old``). Returns what was removed. Only for a folder
-    that no other process is writing to."""
+    """Delete what killed writers left directly in ``folder``: the temporary files and folders of
+    :func:`atomic_path` and :func:`atomic_dir` (``.NAME.XXXXXXXX.tmp``) and the previous folder that
+    :func:`atomic_dir` had set aside (``.NAME.old``). Returns what was removed. Not recursive (what a
+    leftover folder holds goes with it), and only for a folder that no other process writes to."""
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    found = [p for pattern in (".*.tmp", ".*.old") for p in folder.rglob(pattern)]
     removed = []
-    for p in sorted(found, key=lambda q: len(q.parts)):  # a leftover folder takes its contents along
-        if not os.path.lexists(p):
-            continue
-        if p.is_dir() and not p.is_symlink():
+    for p in sorted(folder.iterdir()):
+        is_dir = p.is_dir() and not p.is_symlink()
+        if _LEFTOVER.match(p.name):
+            shutil.rmtree(p) if is_dir else p.unlink()
+        elif _SET_ASIDE.match(p.name) and is_dir:
             shutil.rmtree(p)
         else:
-            p.unlink()
+            continue
         removed.append(p)
     return removed
 

@@ -171,7 +171,8 @@ class Pipeline:
     def run(self) -> dict:
         warm_up_threads()  # before any stage's torch work (stillsplat/cputhreads.py)
         self.out.mkdir(parents=True, exist_ok=True)
-        leftovers = remove_leftovers(self.out)
+        # the folders the stages write into (what is written inside a temporary folder goes with it)
+        leftovers = remove_leftovers(self.out) + remove_leftovers(self.out / "cache")
         if leftovers:
             self._log(f"[out] removed {len(leftovers)} temporary file(s) of an interrupted run")
         save_config(self.cfg, self.out / "config.yaml")

@@ -68,20 +68,29 @@ def test_outputs_get_normal_permissions(tmp_path):
 
 def test_remove_leftovers_of_killed_writers(tmp_path):
     # what a process killed inside atomic_path / atomic_dir leaves behind, beside real outputs
-    (tmp_path / "cache").mkdir()
-    (tmp_path / "cache" / ".train-ab.pt.x1y2.tmp").write_bytes(b"half a checkpoint")
-    (tmp_path / ".renders.k3j4.tmp").mkdir()
-    (tmp_path / ".renders.k3j4.tmp" / "00000.png").write_bytes(b"png")
-    (tmp_path / ".renders.k3j4.tmp" / ".00001.png.q.tmp").write_bytes(b"p")
+    (tmp_path / ".train-ab.pt.x1y2z3w4.tmp").write_bytes(b"half a checkpoint")
+    (tmp_path / ".renders.k3j4_5l6.tmp").mkdir()
+    (tmp_path / ".renders.k3j4_5l6.tmp" / "00000.png").write_bytes(b"png")
     (tmp_path / ".masks.old").mkdir()
-    keep = [tmp_path / "metrics.json", tmp_path / "cache" / "train-ab.pt", tmp_path / "renders" / "00000.png"]
+    keep = [
+        tmp_path / "metrics.json",
+        tmp_path / "train-ab.pt",
+        tmp_path / "renders" / "00000.png",
+        tmp_path / ".notes.tmp",  # not a name the writers give
+        tmp_path / ".backup.old",  # atomic_dir sets aside folders only
+        tmp_path / "sub" / ".x.abcdefgh.tmp",  # not recursive
+    ]
     for k in keep:
         k.parent.mkdir(exist_ok=True)
         k.write_bytes(b"kept")
     removed = remove_leftovers(tmp_path)
-    assert {p.name for p in removed} == {".train-ab.pt.x1y2.tmp", ".renders.k3j4.tmp", ".masks.old"}
+    assert {p.name for p in removed} == {".train-ab.pt.x1y2z3w4.tmp", ".renders.k3j4_5l6.tmp", ".masks.old"}
     assert sorted(p for p in tmp_path.rglob("*") if p.is_file()) == sorted(keep)
     assert remove_leftovers(tmp_path) == [] and remove_leftovers(tmp_path / "absent") == []
-    with atomic_path(tmp_path / "a.txt") as tmp:  # what a finished writer leaves is its output only
+    # the real writers' names match (which is why no other process may write there meanwhile)
+    with pytest.raises(FileNotFoundError), atomic_path(tmp_path / "a.txt") as tmp:
         tmp.write_text("a")
-    assert remove_leftovers(tmp_path) == [] and (tmp_path / "a.txt").read_text() == "a"
+        assert remove_leftovers(tmp_path) == [tmp]
+    with pytest.raises(FileNotFoundError), atomic_dir(tmp_path / "d") as tmp:
+        assert remove_leftovers(tmp_path) == [tmp]
+    assert not (tmp_path / "a.txt").exists() and not (tmp_path / "d").exists()

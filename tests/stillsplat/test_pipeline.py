@@ -187,7 +187,7 @@ def test_interrupted_run_resumes(tmp_path):
     proc.wait()
     assert not (out / "gaussians.ply").exists()
     # what a kill inside a write leaves (the kill above may or may not have hit one)
-    leftover = out / "cache" / ".train-0123.pt.a1b2.tmp"
+    leftover = out / "cache" / ".train-0123.pt.a1b2c3d4.tmp"
     leftover.write_bytes(b"half a checkpoint")
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
