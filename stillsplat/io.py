@@ -82,12 +82,12 @@ def remove_leftovers(folder: str | Path) -> list[Path]:
     removed = []
     for p in sorted(folder.iterdir()):
         is_dir = p.is_dir() and not p.is_symlink()
-        if _LEFTOVER.match(p.name):
-            shutil.rmtree(p) if is_dir else p.unlink()
-        elif _SET_ASIDE.match(p.name) and is_dir:
+        if not (_LEFTOVER.match(p.name) or (is_dir and _SET_ASIDE.match(p.name))):
+            continue
+        if is_dir:
             shutil.rmtree(p)
         else:
-            continue
+            p.unlink()
         removed.append(p)
     return removed
 

@@ -480,8 +480,8 @@ class Pipeline:
                     {**cams.info, "pose_refined": True},
                 )
                 refined.scaled(video.width, video.height).save(self.out / "cameras_refined.json")
-            # with it go the checkpoints that interrupted runs with other settings left behind
-            for stale in [ckpt, *ckpt.parent.glob("train-*.pt")]:
+            # its checkpoint, and those that interrupted runs with other settings left behind
+            for stale in ckpt.parent.glob("train-*.pt"):
                 stale.unlink(missing_ok=True)
             return {
                 "gaussians": int(res.params["means"].shape[0]),
