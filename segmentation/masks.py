@@ -178,12 +178,22 @@ def window_spacing(windows: list[WindowFeatures]) -> float:
 
 
 def _bilateral_splat(
-    num: np.ndarray, den: np.ndarray, image: np.ndarray, sigma: float, radius: int, colour_sigma: float
+    num: np.ndarray,
+    den: np.ndarray,
+    image: np.ndarray,
+    sigma: float,
+    radius: int,
+    colour_sigma: float,
+    max_entries: int = 1 << 20,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint bilateral filter of the sparse splat images num, den [H, W] guided by the RGB image.
 
     The spatial kernel is the normalised Gaussian of cv2.GaussianBlur, so without colour
-    differences the result equals the plain blur (up to the kernel's truncation).
+    differences the result equals the plain blur (up to the kernel's truncation). Each source pixel
+    (a pixel with splatted tracks) scatters into its (2 radius + 1)^2 neighbours; the scatters of
+    many kernel rows are summed by one ``np.bincount``, at most ``max_entries`` (source, offset)
+    pairs at a time. The cost then follows the number of pairs, not the kernel size times the
+    image size: a few sparse tracks with a wide kernel cost no more than many with a narrow one.
     """
     h, w = den.shape
     ys, xs = np.nonzero(den)
@@ -196,17 +206,22 @@ def _bilateral_splat(
     src_num, src_den, src_lab = num[ys, xs], den[ys, xs], lab[ys, xs]
     flat_lab = lab.reshape(-1, 3)
     inv = -0.5 / colour_sigma**2
-    for dy in range(-radius, radius + 1):
-        ty = ys + dy
-        oky = (ty >= 0) & (ty < h)
-        for dx in range(-radius, radius + 1):
-            tx = xs + dx
-            ok = oky & (tx >= 0) & (tx < w)
-            idx = ty[ok] * w + tx[ok]
-            diff = flat_lab[idx] - src_lab[ok]
-            wgt = (g[dy + radius] * g[dx + radius]) * np.exp(inv * np.einsum("kc,kc->k", diff, diff))
-            out_a += np.bincount(idx, wgt * src_num[ok], minlength=h * w)
-            out_b += np.bincount(idx, wgt * src_den[ok], minlength=h * w)
+    side = 2 * radius + 1
+    rows = max(1, max_entries // (len(ys) * side))  # kernel rows per bincount
+    dx = np.arange(-radius, radius + 1)
+    for y0 in range(-radius, radius + 1, rows):
+        dy = np.arange(y0, min(y0 + rows, radius + 1))
+        # [offsets, sources], offsets in row-major kernel order
+        oy, ox = np.repeat(dy, side)[:, None], np.tile(dx, len(dy))[:, None]
+        ty, tx = ys[None] + oy, xs[None] + ox
+        ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+        idx = (ty * w + tx)[ok]
+        src = np.broadcast_to(np.arange(len(ys)), ok.shape)[ok]
+        spatial = np.broadcast_to(g[oy + radius] * g[ox + radius], ok.shape)[ok]
+        diff = flat_lab[idx] - src_lab[src]
+        wgt = spatial * np.exp(inv * np.einsum("kc,kc->k", diff, diff))
+        out_a += np.bincount(idx, wgt * src_num[src], minlength=h * w)
+        out_b += np.bincount(idx, wgt * src_den[src], minlength=h * w)
     return out_a.reshape(h, w).astype(np.float32), out_b.reshape(h, w).astype(np.float32)
 
 

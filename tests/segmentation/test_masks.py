@@ -1,5 +1,6 @@
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -77,6 +78,39 @@ def test_edge_aware_splat_stops_at_colour_edges():
     flat = np.full_like(guide, 100)
     same = coarse_probabilities([wf], [p[keep]], 2, 40, 60, guide=flat, colour_sigma=10.0, **kw)
     np.testing.assert_allclose(same, plain, atol=1e-5)
+
+
+def test_bilateral_splat_equals_the_scatter_it_defines():
+    # every source pixel adds g(dy) g(dx) exp(-|lab(target) - lab(source)|^2 / (2 s^2)) times its
+    # value to each target pixel of its kernel; checked by a direct loop over sources and offsets,
+    # with the pairs summed in one pass and in many small ones
+    from segmentation.masks import _bilateral_splat
+    from segmentation.refine import lab_image
+
+    rng = np.random.default_rng(0)
+    h, w, radius, sigma, cs = 17, 23, 5, 2.0, 9.0
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    num, den = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+    ys, xs = rng.integers(0, h, 12), rng.integers(0, w, 12)
+    np.add.at(den, (ys, xs), 1.0)
+    np.add.at(num, (ys, xs), rng.uniform(0, 1, 12).astype(np.float32))
+    lab = lab_image(image).astype(np.float64)
+    g = cv2.getGaussianKernel(2 * radius + 1, sigma).ravel()
+    ref_a, ref_b = np.zeros((h, w)), np.zeros((h, w))
+    for y, x in zip(*np.nonzero(den)):
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                if 0 <= y + dy < h and 0 <= x + dx < w:
+                    d2 = ((lab[y + dy, x + dx] - lab[y, x]) ** 2).sum()
+                    wgt = g[dy + radius] * g[dx + radius] * np.exp(-0.5 * d2 / cs**2)
+                    ref_a[y + dy, x + dx] += wgt * num[y, x]
+                    ref_b[y + dy, x + dx] += wgt * den[y, x]
+    for max_entries in (1 << 20, 30):
+        a, b = _bilateral_splat(num, den, image, sigma, radius, cs, max_entries=max_entries)
+        np.testing.assert_allclose(a, ref_a, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(b, ref_b, rtol=1e-5, atol=1e-7)
+    empty = np.zeros_like(den)
+    assert not _bilateral_splat(empty, empty, image, sigma, radius, cs)[1].any()
 
 
 def test_track_spacing():
@@ -158,8 +192,6 @@ def test_classify_windows_splits_large_windows(scene):
 
 def _moving_square_clip(n=9, h=60, w=80, size=16, speed=3):
     """A textured square sliding over a textured, still background: frames and true masks."""
-    import cv2
-
     rng = np.random.default_rng(0)
     bg = cv2.GaussianBlur(rng.uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), 1.5)
     fg = cv2.GaussianBlur(rng.uniform(0, 255, (size, size, 3)).astype(np.float32), (0, 0), 1.0)
