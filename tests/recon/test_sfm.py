@@ -181,7 +181,7 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
 
     clip = make_clip(
         1, camera_motion="orbit", num_frames=12, photo_prob=1.0, focal_range=(0.6, 1.0),
-        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0,
+        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0, width=240, height=144,
     )
     cfg = CameraConfig(
         num_threads=1, paths=("incremental", "rotation_only"), incremental_seeds=1, min_points=10**6

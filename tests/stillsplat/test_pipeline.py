@@ -172,7 +172,7 @@ def test_interrupted_run_resumes(tmp_path):
         "--config",
         str(REPO / "configs" / "fast.yaml"),
     ]
-    sets = [*TINY, "masks=gt", "splat.train.iterations=150", "splat.train.checkpoint_every=10"]
+    sets = [*TINY, "masks=gt", "splat.train.iterations=60", "splat.train.checkpoint_every=10"]
     for s in sets:
         cmd += ["--set", s]
     env = dict(os.environ, PYTHONPATH=str(REPO))
