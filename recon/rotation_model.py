@@ -194,13 +194,15 @@ def _refine(
         )
         return R, f
 
+    homogeneous = [np.c_[xa, np.ones(len(xa))] for _, _, xa, _ in pairs]  # built once, not per call
+
     def fun(x):
         R, f = unpack(x)
         K = _K(f, w, h)
         Ki = np.linalg.inv(K)
         out = []
-        for a, b, xa, xb in pairs:
-            rays = np.c_[xa, np.ones(len(xa))] @ Ki.T
+        for (a, b, _, xb), xh in zip(pairs, homogeneous):
+            rays = xh @ Ki.T
             out.append((_project(K, R[b] @ R[a].T, rays) - xb).ravel())
         return np.concatenate(out)
 
