@@ -129,6 +129,12 @@ def project_gaussians(
 # binning (no autograd)
 
 
+def _take(x: Tensor, idx: Tensor) -> Tensor:
+    """x[idx] for a 1-D index along the first axis (index_select: the same values, and on the CPU
+    several times faster than advanced indexing)."""
+    return x.index_select(0, idx)
+
+
 @dataclass
 class _Plan:
     """Work layout: entries (tile, Gaussian) sorted by (tile, depth), regrouped into dense blocks.
@@ -182,28 +188,28 @@ def _bin(
 
     # Gaussians in increasing depth, so entries are generated depth-ordered per tile
     idx = torch.nonzero(ok).squeeze(1)
-    idx = idx[torch.argsort(z[idx], stable=True)]
-    tx0 = torch.div(u0[idx], tw, rounding_mode="floor").long()
-    tx1 = torch.div(u1[idx], tw, rounding_mode="floor").long()
-    ty0 = torch.div(v0[idx], th, rounding_mode="floor").long()
-    ty1 = torch.div(v1[idx], th, rounding_mode="floor").long()
+    idx = _take(idx, torch.argsort(_take(z, idx), stable=True))
+    tx0 = torch.div(_take(u0, idx), tw, rounding_mode="floor").long()
+    tx1 = torch.div(_take(u1, idx), tw, rounding_mode="floor").long()
+    ty0 = torch.div(_take(v0, idx), th, rounding_mode="floor").long()
+    ty1 = torch.div(_take(v1, idx), th, rounding_mode="floor").long()
     nx = tx1 - tx0 + 1
     counts = nx * (ty1 - ty0 + 1)
     total = int(counts.sum())
     rep = torch.repeat_interleave(torch.arange(len(idx), device=dev), counts, output_size=total)
-    local = torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[rep]
-    nx_e = nx[rep]
-    etx = tx0[rep] + local % nx_e
-    ety = ty0[rep] + torch.div(local, nx_e, rounding_mode="floor")
-    eg = idx[rep]
+    local = torch.arange(total, device=dev) - _take(torch.cumsum(counts, 0) - counts, rep)
+    nx_e = _take(nx, rep)
+    etx = _take(tx0, rep) + local % nx_e
+    ety = _take(ty0, rep) + torch.div(local, nx_e, rounding_mode="floor")
+    eg = _take(idx, rep)
 
     if s.exact_tile_test and total:
         # minimum of q over the rectangle spanned by the tile's pixel centres
-        X0 = etx.to(mx.dtype) * tw + 0.5 - mx[eg]
-        Y0 = ety.to(mx.dtype) * th + 0.5 - my[eg]
+        X0 = etx.to(mx.dtype) * tw + 0.5 - _take(mx, eg)
+        Y0 = ety.to(mx.dtype) * th + 0.5 - _take(my, eg)
         X1 = X0 + (tw - 1)
         Y1 = Y0 + (th - 1)
-        ea, eb, ec = a[eg], b[eg], c[eg]
+        ea, eb, ec = _take(a, eg), _take(b, eg), _take(c, eg)
         inside = (X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0)
 
         def on_vertical(X: Tensor) -> Tensor:
@@ -218,12 +224,12 @@ def _bin(
             torch.minimum(on_vertical(X0), on_vertical(X1)),
             torch.minimum(on_horizontal(Y0), on_horizontal(Y1)),
         )
-        keep = torch.nonzero(inside | (qmin <= tau_pad[eg])).squeeze(1)
-        eg, etx, ety = eg[keep], etx[keep], ety[keep]
+        keep = torch.nonzero(inside | (qmin <= _take(tau_pad, eg))).squeeze(1)
+        eg, etx, ety = _take(eg, keep), _take(etx, keep), _take(ety, keep)
 
     etile = (ety * ntx + etx).int()
     etile, perm = torch.sort(etile, stable=True)  # entries of a tile stay in depth order
-    eg = eg[perm]
+    eg = _take(eg, perm)
     num_entries = eg.numel()
 
     # blocks: tiles sorted by entry count, grouped so that padding to the longest stays small
@@ -252,8 +258,8 @@ def _bin(
         offset += ent.numel()
         i = j
     slot = torch.cat(slots) if slots else torch.zeros(0, dtype=torch.long, device=dev)
-    pad_gauss = torch.cat([eg, torch.full((1,), n, dtype=eg.dtype, device=dev)])[slot]
-    pad_tile = torch.cat([etile, torch.zeros(1, dtype=etile.dtype, device=dev)])[slot]
+    pad_gauss = _take(torch.cat([eg, torch.full((1,), n, dtype=eg.dtype, device=dev)]), slot)
+    pad_tile = _take(torch.cat([etile, torch.zeros(1, dtype=etile.dtype, device=dev)]), slot)
     return _Plan(pad_gauss, pad_tile, chunks, num_entries, ntx, nty, radii)
 
 
@@ -287,18 +293,19 @@ def _slot_inputs(
     oy = (
         torch.div(plan.pad_tile, plan.num_tiles_x, rounding_mode="floor").to(dt) + 0.5
     ) * s.tile_height
-    m = means2d[gc]
+    m = _take(means2d, gc)
     mux = m[:, 0] - ox
     muy = m[:, 1] - oy
-    a, b, c = conics[gc].unbind(-1)
-    log_o = torch.log(opacities[gc].clamp_min(1e-30))
+    a, b, c = _take(conics, gc).unbind(-1)
+    log_o = torch.log(_take(opacities, gc).clamp_min(1e-30))
     k0 = log_o - 0.5 * (a * mux * mux + 2 * b * mux * muy + c * muy * muy)
     k0 = torch.where(pad, torch.full_like(k0, -1e4), k0)
     k = torch.stack([-0.5 * a, -b, -0.5 * c, a * mux + b * muy, b * mux + c * muy, k0], dim=-1)
     keep = (~pad).to(dt)
-    stat = staticness[gc] * keep
+    stat = _take(staticness, gc) * keep
+    d = _take(depths, gc)[:, None]
     feat = (
-        torch.cat([colors[gc], depths[gc, None], torch.ones_like(depths[gc, None])], dim=1)
+        torch.cat([_take(colors, gc), d, torch.ones_like(d)], dim=1)
         * keep[:, None]
     )
     return k, mux, muy, stat, feat
@@ -390,7 +397,7 @@ class _Composite(torch.autograd.Function):
             alpha_u = _block_alpha(k[sl], basis_t, tc, L, s)
             _, one_m, t = _block_transmittance(alpha_u, stat[sl].view(tc, L, 1), s)
             w = _block_weights(t, one_m.reciprocal_())
-            out[tiles] = torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w)  # [Tc, C + 2, P]
+            out.index_copy_(0, tiles, torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w))  # [Tc, C + 2, P]
             if keep:
                 saved[i] = (alpha_u, t)
 
@@ -437,7 +444,7 @@ class _Composite(torch.autograd.Function):
             tc = tiles.numel()
             sl = slice(off, off + tc * L)
             st = stat[sl].view(tc, L, 1)
-            G = g_tiles[tiles]  # [Tc, C + 2, P]
+            G = _take(g_tiles, tiles)  # [Tc, C + 2, P]
             alpha = alpha_u.clamp(max=s.alpha_max)
             inv_one_m = (alpha * st).neg_().add_(1.0).reciprocal_()
             w = _block_weights(t, inv_one_m)
@@ -462,7 +469,7 @@ class _Composite(torch.autograd.Function):
         _for_each_block(block, len(plan.chunks), dev, s)
         g_idx = plan.pad_gauss
         gc = torch.where(g_idx == ctx.n, torch.zeros_like(g_idx), g_idx)
-        a, b, c = conics[gc].unbind(-1)
+        a, b, c = _take(conics, gc).unbind(-1)
         dk0, dk1, dk2, dk3, dk4, dk5 = grad[:6]
         # chain rule from the polynomial coefficients back to (mu, conic, opacity)
         per = torch.stack(
@@ -472,7 +479,7 @@ class _Composite(torch.autograd.Function):
                 -0.5 * dk0 + dk3 * mux - 0.5 * dk5 * mux * mux,  # d a
                 -dk1 + dk3 * muy + dk4 * mux - dk5 * mux * muy,  # d b
                 -0.5 * dk2 + dk4 * muy - 0.5 * dk5 * muy * muy,  # d c
-                dk5 / opacities[gc].clamp_min(1e-30),  # d opacity
+                dk5 / _take(opacities, gc).clamp_min(1e-30),  # d opacity
                 grad[6],  # d staticness
                 *grad[7 : 7 + nf - 1],  # d colour, d depth
             ],
