@@ -503,9 +503,11 @@ class ColmapBackend:
             )
             prior = 1.2 * max(video.width, video.height)
 
-            def try_paths(paths: list[str], db_name: str, prefix: str):
-                """Map with each path (and its runs) until a model passes; its result or None."""
+            def try_paths(paths: list[str], on_tracks: bool):
+                """Map with each path (and its runs) until a model passes; its result or None.
+                ``on_tracks``: on the dense tracks' database (paths named ``tracks_<path>``)."""
                 nonlocal near
+                db_name, prefix = ("tracks.db", "tracks_") if on_tracks else ("database.db", "")
                 for base in paths:
                     path = prefix + base
                     # (seed, focal length in the database) of each run of this path
@@ -538,7 +540,7 @@ class ColmapBackend:
                             )
                             continue
                         figures, reasons = check_model(model, video, cfg, masks)
-                        if prefix == "tracks_" and model.registered.sum() >= 2:
+                        if on_tracks and model.registered.sum() >= 2:
                             reasons += self._track_support_check(model, cfg, figures)
                         attempt = {
                             "path": path,
@@ -562,12 +564,12 @@ class ColmapBackend:
                     bar.update(1)
                 return None
 
-            result = try_paths(colmap_paths, "database.db", "") if colmap_paths else None
+            result = try_paths(colmap_paths, on_tracks=False) if colmap_paths else None
             # after the SIFT paths, when none of them left a model short only of points (on demo
             # seeds 8 and 10 those beat the track path: 0.64 and 0.32 deg against 1.76 and 1.07)
             if result is None and near is None and colmap_paths and cfg.track_paths and self.tracks is not None:
                 info["track_keypoints"] = self._track_database(video, cfg, masks, workdir)
-                result = try_paths(list(cfg.track_paths), "tracks.db", "tracks_")
+                result = try_paths(list(cfg.track_paths), on_tracks=True)
             if result is not None:
                 bar.close()
                 return result
