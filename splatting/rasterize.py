@@ -395,11 +395,14 @@ class _Composite(torch.autograd.Function):
             tc = tiles.numel()
             sl = slice(off, off + tc * L)
             alpha_u = _block_alpha(k[sl], basis_t, tc, L, s)
-            _, one_m, t = _block_transmittance(alpha_u, stat[sl].view(tc, L, 1), s)
-            w = _block_weights(t, one_m.reciprocal_())
+            alpha, one_m, t = _block_transmittance(alpha_u, stat[sl].view(tc, L, 1), s)
+            inv_one_m = one_m.reciprocal_()
+            w = _block_weights(t, inv_one_m)
             out.index_copy_(0, tiles, torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w))  # [Tc, C + 2, P]
             if keep:
-                saved[i] = (alpha_u, t)
+                # kept for the backward pass rather than recomputed there: four block-sized
+                # tensors instead of two, and six fewer passes over the block
+                saved[i] = (alpha, t, inv_one_m, w)
 
         _for_each_block(block, len(plan.chunks), dev, s)
         ctx.save_for_backward(opacities, conics)
@@ -440,14 +443,11 @@ class _Composite(torch.autograd.Function):
         grad = torch.empty(7 + nf, k.shape[0], dtype=dt, device=dev)
 
         def block(i: int) -> None:
-            (tiles, off, L), (alpha_u, t) = plan.chunks[i], ctx.blocks[i]
+            (tiles, off, L), (alpha, t, inv_one_m, w) = plan.chunks[i], ctx.blocks[i]
             tc = tiles.numel()
             sl = slice(off, off + tc * L)
             st = stat[sl].view(tc, L, 1)
             G = _take(g_tiles, tiles)  # [Tc, C + 2, P]
-            alpha = alpha_u.clamp(max=s.alpha_max)
-            inv_one_m = (alpha * st).neg_().add_(1.0).reciprocal_()
-            w = _block_weights(t, inv_one_m)
             # g_i = dL/dw_i per cell, u_i = w_i g_i, suffix_i = sum_{j>i} u_j;
             # dL/dbeta_i = T_{i-1} g_i - suffix_i / (1 - beta_i) = (T_i g_i - suffix_i) / (1 - beta_i),
             # which is 0 past the termination point because T and suffix are.
@@ -456,8 +456,9 @@ class _Composite(torch.autograd.Function):
             suffix = torch.cumsum(u, dim=1).neg_().add_(u.sum(1, keepdim=True))
             dbeta = g.mul_(t).sub_(suffix).mul_(inv_one_m)
             grad[6, sl] = (dbeta * alpha).sum(2).view(-1)  # staticness: sum of alpha' dL/dbeta
-            # d log alpha' = s alpha' dL/dbeta where alpha' is below the clamp (else 0)
-            alpha_free = torch.nn.functional.threshold(alpha_u.neg(), -s.alpha_max, 0.0).neg_()
+            # d log alpha' = s alpha' dL/dbeta where alpha' is below the clamp (else 0); the
+            # clamped alpha' is below alpha_max exactly where the unclamped one is
+            alpha_free = torch.nn.functional.threshold(alpha.neg(), -s.alpha_max, 0.0).neg_()
             dlog = dbeta.mul_(alpha_free).mul_(st)
             grad[:6, sl] = (
                 torch.bmm(basis_t.expand(tc, 6, p), dlog.transpose(1, 2))
