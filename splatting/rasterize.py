@@ -152,6 +152,30 @@ class _Plan:
     radii: Tensor  # [N]
 
 
+def _min_q_outside(
+    a: Tensor, b: Tensor, c: Tensor, X0: Tensor, X1: Tensor, Y0: Tensor, Y1: Tensor
+) -> Tensor:
+    """Minimum of q(X, Y) = a X^2 + 2 b XY + c Y^2 (positive definite) over the rectangle
+    [X0, X1] x [Y0, Y1], elementwise, where the rectangle does not contain the origin.
+
+    q falls along the segment from any point to the origin, and that segment leaves the rectangle
+    through an edge facing the origin, so the minimum lies on one: X = X0 if X0 > 0, else X1
+    (alike for Y). Where no vertical edge faces it, X1's value is still a value on the rectangle,
+    so the minimum of the two stays exact."""
+
+    def on_vertical(X: Tensor) -> Tensor:
+        Y = torch.minimum(torch.maximum(-b * X / c, Y0), Y1)
+        return a * X * X + 2 * b * X * Y + c * Y * Y
+
+    def on_horizontal(Y: Tensor) -> Tensor:
+        X = torch.minimum(torch.maximum(-b * Y / a, X0), X1)
+        return a * X * X + 2 * b * X * Y + c * Y * Y
+
+    return torch.minimum(
+        on_vertical(torch.where(X0 > 0, X0, X1)), on_horizontal(torch.where(Y0 > 0, Y0, Y1))
+    )
+
+
 def _bin(
     means2d: Tensor,
     conics: Tensor,
@@ -211,19 +235,7 @@ def _bin(
         Y1 = Y0 + (th - 1)
         ea, eb, ec = _take(a, eg), _take(b, eg), _take(c, eg)
         inside = (X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0)
-
-        def on_vertical(X: Tensor) -> Tensor:
-            Y = torch.minimum(torch.maximum(-eb * X / ec, Y0), Y1)
-            return ea * X * X + 2 * eb * X * Y + ec * Y * Y
-
-        def on_horizontal(Y: Tensor) -> Tensor:
-            X = torch.minimum(torch.maximum(-eb * Y / ea, X0), X1)
-            return ea * X * X + 2 * eb * X * Y + ec * Y * Y
-
-        qmin = torch.minimum(
-            torch.minimum(on_vertical(X0), on_vertical(X1)),
-            torch.minimum(on_horizontal(Y0), on_horizontal(Y1)),
-        )
+        qmin = _min_q_outside(ea, eb, ec, X0, X1, Y0, Y1)
         keep = torch.nonzero(inside | (qmin <= _take(tau_pad, eg))).squeeze(1)
         eg, etx, ety = _take(eg, keep), _take(etx, keep), _take(ety, keep)
 
@@ -236,28 +248,29 @@ def _bin(
     tile_counts = torch.bincount(etile, minlength=ntx * nty)
     tile_start = torch.cumsum(tile_counts, 0) - tile_counts
     order = torch.argsort(tile_counts, descending=True)
-    counts_sorted = tile_counts[order].tolist()
+    nz = int(torch.count_nonzero(tile_counts))  # tiles with entries: order[:nz]
+    tiles_nz = order[:nz]
+    counts_sorted = _take(tile_counts, tiles_nz).tolist()
     p = th * tw
     chunks = []
-    slots = []
+    slot_len = []  # per tile of order[:nz]: the slots it gets (its block's L)
     offset = 0
     i = 0
-    while i < len(counts_sorted) and counts_sorted[i] > 0:
+    while i < nz:
         L = counts_sorted[i]
-        j = min(i + max(1, s.chunk_cells // (L * p)), len(counts_sorted))
-        while counts_sorted[j - 1] == 0:
-            j -= 1
-        tiles = order[i:j]
-        ar = torch.arange(L, device=dev)
-        ent = tile_start[tiles][:, None] + ar[None, :]
-        ent = torch.where(
-            ar[None, :] < tile_counts[tiles][:, None], ent, torch.full_like(ent, num_entries)
-        )
-        slots.append(ent.reshape(-1))
-        chunks.append((tiles, offset, L))
-        offset += ent.numel()
+        j = min(i + max(1, s.chunk_cells // (L * p)), nz)
+        chunks.append((order[i:j], offset, L))
+        slot_len += [L] * (j - i)
+        offset += (j - i) * L
         i = j
-    slot = torch.cat(slots) if slots else torch.zeros(0, dtype=torch.long, device=dev)
+    # slot r of a tile holds its r-th entry, or the dummy index num_entries past its count
+    lens = torch.tensor(slot_len, dtype=torch.long, device=dev)
+    rep = torch.repeat_interleave(torch.arange(nz, device=dev), lens, output_size=offset)
+    r = torch.arange(offset, device=dev) - _take(torch.cumsum(lens, 0) - lens, rep)
+    first = _take(_take(tile_start, tiles_nz), rep)
+    slot = torch.where(
+        r < _take(_take(tile_counts, tiles_nz), rep), first + r, torch.full_like(r, num_entries)
+    )
     pad_gauss = _take(torch.cat([eg, torch.full((1,), n, dtype=eg.dtype, device=dev)]), slot)
     pad_tile = _take(torch.cat([etile, torch.zeros(1, dtype=etile.dtype, device=dev)]), slot)
     return _Plan(pad_gauss, pad_tile, chunks, num_entries, ntx, nty, radii)

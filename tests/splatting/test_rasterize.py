@@ -219,3 +219,40 @@ def test_bench_scene_pairs_cover_screen():
     scene = bench_scene(2000)
     out = rasterize(**scene)
     assert out.alpha.mean() > 0.05 and out.num_cells > 0
+
+
+def test_tile_test_minimum_over_a_rectangle_matches_dense_sampling():
+    # the exact tile test evaluates q only on the two edges that face the ellipse's centre
+    from splatting.rasterize import _min_q_outside
+
+    g = torch.Generator().manual_seed(3)
+    n = 1000
+    f64 = torch.float64
+    L = torch.randn(n, 2, 2, generator=g, dtype=f64)
+    A = L @ L.transpose(1, 2) + 0.05 * torch.eye(2, dtype=f64)  # positive definite conics
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+    X0 = torch.randn(n, generator=g, dtype=f64) * 6
+    Y0 = torch.randn(n, generator=g, dtype=f64) * 6
+    X1 = X0 + 0.5 + 7 * torch.rand(n, generator=g, dtype=f64)
+    Y1 = Y0 + 0.5 + 7 * torch.rand(n, generator=g, dtype=f64)
+    outside = ~((X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0))
+    got = _min_q_outside(a, b, c, X0, X1, Y0, Y1)[outside]
+    s = torch.linspace(0, 1, 81, dtype=f64)
+    X = X0[:, None, None] + (X1 - X0)[:, None, None] * s[None, :, None]
+    Y = Y0[:, None, None] + (Y1 - Y0)[:, None, None] * s[None, None, :]
+    q = a[:, None, None] * X**2 + 2 * b[:, None, None] * X * Y + c[:, None, None] * Y**2
+    sampled = q.flatten(1).min(1).values[outside]
+
+    def edge_min(fixed, lo, hi, vertical):  # exact minimum of q along one edge
+        free = torch.minimum(torch.maximum(-b * fixed / (c if vertical else a), lo), hi)
+        X, Y = (fixed, free) if vertical else (free, fixed)
+        return a * X * X + 2 * b * X * Y + c * Y * Y
+
+    four = torch.stack(
+        [edge_min(x, Y0, Y1, True) for x in (X0, X1)]
+        + [edge_min(y, X0, X1, False) for y in (Y0, Y1)]
+    ).min(0).values[outside]
+    assert outside.sum() > 700
+    assert torch.allclose(got, four, rtol=1e-12, atol=1e-12)  # the two facing edges suffice
+    assert (got <= sampled + 1e-9).all()  # never above a value on the rectangle
+    assert ((sampled - got) <= 0.05 * (1 + sampled)).all()  # and near the sampled minimum
