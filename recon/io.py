@@ -84,7 +84,7 @@ def load_scene(path: str | Path, cfg: SceneConfig | None = None, **overrides) ->
     frames_dir, masks_dir, colmap_root = _resolve_folder(path, cfg, notes)
     files = _list_images(frames_dir, notes)
     files = _select(files, cfg, frames_dir)
-    frames, full_size = _read_frames(files, notes)
+    frames, full_size = _read_frames(files, notes, cfg.width)
     gt_full = (
         _read_masks(masks_dir, files, full_size, notes)
         if masks_dir is not None and cfg.load_masks
@@ -231,13 +231,19 @@ def _imread(path: Path) -> np.ndarray:
     return img
 
 
-def _read_frames(files: list[Path], notes: list[str]) -> tuple[np.ndarray, tuple[int, int]]:
-    """Decode ``files`` into [N, H0, W0, 3] uint8 RGB at their own (common) size."""
+def _read_frames(
+    files: list[Path], notes: list[str], width: int = 0
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode ``files`` into [N, H, W, 3] uint8 RGB at the working size for ``width``
+    (:func:`_working_size`), and return it with the files' own (common) size (W0, H0). Each frame
+    is resized as it is decoded, so that a long clip of large photos never sits in memory at full
+    size (300 frames of 4K video are 7.5 GB)."""
     conv: dict[str, str] = {}
     first = _to_rgb8(_imread(files[0]), str(files[0]), conv)
     h, w = first.shape[:2]
-    frames = np.empty((len(files), h, w, 3), np.uint8)
-    frames[0] = first
+    size = _working_size((w, h), width)
+    frames = np.empty((len(files), size[1], size[0], 3), np.uint8)
+    frames[0] = _to_working_size(first, size)
     for i, f in enumerate(files[1:], start=1):
         img = _to_rgb8(_imread(f), str(f), conv)
         if img.shape[:2] != (h, w):
@@ -245,9 +251,16 @@ def _read_frames(files: list[Path], notes: list[str]) -> tuple[np.ndarray, tuple
                 f"{f} is {img.shape[1]}x{img.shape[0]} but {files[0].name} is {w}x{h}; all frames of a clip "
                 "must have the same size (resize them or remove the odd ones)"
             )
-        frames[i] = img
+        frames[i] = _to_working_size(img, size)
     notes.extend(conv.values())
     return frames, (w, h)
+
+
+def _to_working_size(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``img`` [H0, W0, 3] resized to ``size`` (W, H) by area averaging (itself when it is that size)."""
+    if (img.shape[1], img.shape[0]) == size:
+        return img
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
 def _find_mask(masks_dir: Path, frame: Path) -> Path | None:
@@ -319,8 +332,8 @@ def _make_video(
     fps: float | None,
 ) -> Video:
     w, h = _working_size(full_size, cfg.width)
-    if (w, h) != full_size:
-        frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
+    if frames.shape[1:3] != (h, w):
+        frames = np.stack([_to_working_size(f, (w, h)) for f in frames])
     gt = None
     if gt_full is not None:
         if (w, h) == full_size:
@@ -344,6 +357,7 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
         )
     fps = cap.get(cv2.CAP_PROP_FPS) or None
     frames, names, index = [], [], 0
+    full: tuple[int, int] | None = None  # (W0, H0) of the first frame
     conv: dict[str, str] = {}
     try:
         while True:
@@ -356,11 +370,14 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
                 if not ok:
                     break
                 rgb = _to_rgb8(img, f"{path} frame {index}", conv)
-                if frames and rgb.shape != frames[0].shape:
+                if full is None:
+                    full = (rgb.shape[1], rgb.shape[0])
+                elif (rgb.shape[1], rgb.shape[0]) != full:
                     raise SceneError(
                         f"{path}: frame {index} changes size; re-encode the video at one size"
                     )
-                frames.append(rgb)
+                # resized as it is decoded: a long clip never sits in memory at full size
+                frames.append(_to_working_size(rgb, _working_size(full, cfg.width)))
                 names.append(f"{index:05d}.png")
                 if cfg.max_frames and len(frames) >= cfg.max_frames:
                     break
@@ -373,9 +390,10 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
             f"{path} gave {len(frames)} frame(s) with start={cfg.start}, stride={cfg.stride}; at least 2 are "
             "needed (the file may be corrupt, or lower the start/stride)"
         )
-    full = np.stack(frames)
-    h, w = full.shape[1:3]
-    video = _make_video(full, names, None, (w, h), cfg, str(path), fps if fps and fps > 0 else None)
+    assert full is not None
+    video = _make_video(
+        np.stack(frames), names, None, full, cfg, str(path), fps if fps and fps > 0 else None
+    )
     return Scene(video, None, None, notes)
 
 

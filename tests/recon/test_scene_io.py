@@ -31,6 +31,37 @@ def test_frames_folder_natural_order_and_resize(tmp_path):
     assert v.gt_masks is None and scene.cameras is None
 
 
+def test_frames_are_resized_as_they_are_decoded(tmp_path):
+    """A clip is never held at full size: the peak of the memory that numpy allocates while
+    loading 20 frames stays below 8 full-size frames (the full stack would be 20), for a folder of
+    frames and for a video file, and the frames equal the resize of the full ones."""
+    import tracemalloc
+
+    frames = _frames(20, 300, 400)
+    _write(tmp_path / "f", frames)
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (400, 300))
+    sources = [tmp_path / "f"]
+    if writer.isOpened():
+        for f in frames:
+            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        writer.release()
+        sources.append(path)
+    full = frames[0].nbytes
+    for src in sources:
+        tracemalloc.start()
+        try:
+            v = load_scene(src, width=40).video
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert v.frames.shape == (20, 30, 40, 3) and v.full_size == (400, 300)
+        assert peak < 8 * full, f"{src.name}: peak {peak} bytes, a full frame is {full}"
+    v = load_scene(tmp_path / "f", width=40).video
+    ref = np.stack([cv2.resize(f, (40, 30), interpolation=cv2.INTER_AREA) for f in frames])
+    assert np.array_equal(v.frames, ref)
+
+
 def test_width_zero_keeps_source_size_and_never_upsamples(tmp_path):
     _write(tmp_path / "f", _frames(2, 30, 50))
     assert load_scene(tmp_path / "f", width=0).video.frames.shape == (2, 30, 50, 3)
