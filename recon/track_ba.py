@@ -57,7 +57,9 @@ def _triangulate(xy: np.ndarray, vis: np.ndarray, P: np.ndarray) -> np.ndarray:
     A = np.stack([r1, r2], 1) * vis[:, None, :, None]  # [N, 2, K, 4]
     A = A.transpose(2, 0, 1, 3).reshape(xy.shape[1], -1, 4)
     A = A / (np.linalg.norm(A, axis=-1, keepdims=True).mean(1, keepdims=True) + 1e-12)
-    _, _, vt = np.linalg.svd(A)
+    # the reduced SVD gives the same V bit for bit; the full one would also build U, [K, 2N, 2N]
+    # (2.3 GB for 5000 tracks over 120 frames)
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
     X = vt[:, -1]
     w = X[:, 3:4]
     return X[:, :3] / np.where(np.abs(w) < 1e-12, 1e-12, w)

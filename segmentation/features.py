@@ -208,10 +208,11 @@ def _triangulate_residual(xn: np.ndarray, ok: np.ndarray, T: np.ndarray) -> np.n
         return np.where(good, res, 1e3)
 
     # finite point
-    _, _, vt = np.linalg.svd(A / scale)
+    # reduced SVDs: the same V bit for bit, without U [K, 2T, 2T]
+    _, _, vt = np.linalg.svd(A / scale, full_matrices=False)
     res_fin = project(vt[:, -1] * np.sign(vt[:, -1, 3:4] + 1e-30))
     # point at infinity (direction only): 3 columns
-    _, _, vt3 = np.linalg.svd(A[..., :3] / scale)
+    _, _, vt3 = np.linalg.svd(A[..., :3] / scale, full_matrices=False)
     d = vt3[:, -1]
     # choose the sign that puts the direction in front of the cameras
     front = np.einsum("tij,kj->tki", R, d)[..., 2]  # [T, K] depth of the direction in each camera
