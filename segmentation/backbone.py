@@ -216,20 +216,32 @@ def semantic_maps(
     """
     if frames.ndim != 4:
         raise ValueError(f"frames must be [N, H, W, 3] uint8 or [N, 3, H, W] float, got {tuple(frames.shape)}")
-    if frames.dtype == torch.uint8:
+    as_bytes = frames.dtype == torch.uint8
+    if as_bytes:
         if frames.shape[-1] != 3:
             raise ValueError(f"uint8 frames must be [N, H, W, 3], got {tuple(frames.shape)}")
-        frames = frames.permute(0, 3, 1, 2).float() / 255.0
+        h, w = frames.shape[1:3]
     elif frames.shape[1] != 3:
         raise ValueError(f"float frames must be [N, 3, H, W], got {tuple(frames.shape)}")
-    h, w = frames.shape[-2:]
+    else:
+        h, w = frames.shape[-2:]
     size = (-(-h // stride), -(-w // stride))
     params = list(backbone.parameters())
-    if params:
-        frames = frames.to(dtype=params[0].dtype, device=params[0].device)
-    out = []
+    out: torch.Tensor | None = None
+    # batch by batch into one preallocated result: a long clip is never held as float frames, nor
+    # its maps twice (300 frames at 427x240 would be 0.7 GB of floats and 1 GB of maps)
     for i in range(0, len(frames), batch):
-        maps = backbone(frames[i : i + batch])
+        x = frames[i : i + batch]
+        if as_bytes:
+            x = x.permute(0, 3, 1, 2).float() / 255.0
+        if params:
+            x = x.to(dtype=params[0].dtype, device=params[0].device)
+        maps = backbone(x)
         maps = [F.normalize(F.interpolate(m, size=size, mode="bilinear", align_corners=False), dim=1) for m in maps]
-        out.append(torch.cat(maps, dim=1).float())
-    return torch.cat(out, dim=0)
+        m = torch.cat(maps, dim=1).float()
+        if out is None:
+            out = m.new_empty((len(frames), m.shape[1], *size))
+        out[i : i + len(m)] = m
+    if out is None:
+        raise ValueError("semantic_maps: no frames")
+    return out
