@@ -90,9 +90,7 @@ def load_scene(path: str | Path, cfg: SceneConfig | None = None, **overrides) ->
         if masks_dir is not None and cfg.load_masks
         else None
     )
-    video = _make_video(
-        frames, [f.name for f in files], gt_full, full_size, cfg, str(frames_dir), None
-    )
+    video = _make_video(frames, [f.name for f in files], gt_full, full_size, str(frames_dir), None)
 
     cameras = points = None
     if cfg.use_colmap and colmap_root is not None:
@@ -232,7 +230,7 @@ def _imread(path: Path) -> np.ndarray:
 
 
 def _read_frames(
-    files: list[Path], notes: list[str], width: int = 0
+    files: list[Path], notes: list[str], width: int
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """Decode ``files`` into [N, H, W, 3] uint8 RGB at the working size for ``width``
     (:func:`_working_size`), and return it with the files' own (common) size (W0, H0). Each frame
@@ -323,17 +321,14 @@ def _working_size(full_size: tuple[int, int], width: int) -> tuple[int, int]:
 
 
 def _make_video(
-    frames: np.ndarray,
+    frames: np.ndarray,  # [N, H, W, 3] at the working size (resized as they were decoded)
     names: list[str],
     gt_full: np.ndarray | None,
     full_size: tuple[int, int],
-    cfg: SceneConfig,
     source: str,
     fps: float | None,
 ) -> Video:
-    w, h = _working_size(full_size, cfg.width)
-    if frames.shape[1:3] != (h, w):
-        frames = np.stack([_to_working_size(f, (w, h)) for f in frames])
+    h, w = frames.shape[1:3]
     gt = None
     if gt_full is not None:
         if (w, h) == full_size:
@@ -358,6 +353,7 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
     fps = cap.get(cv2.CAP_PROP_FPS) or None
     frames, names, index = [], [], 0
     full: tuple[int, int] | None = None  # (W0, H0) of the first frame
+    size: tuple[int, int] | None = None  # its working size
     conv: dict[str, str] = {}
     try:
         while True:
@@ -372,12 +368,13 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
                 rgb = _to_rgb8(img, f"{path} frame {index}", conv)
                 if full is None:
                     full = (rgb.shape[1], rgb.shape[0])
+                    size = _working_size(full, cfg.width)
                 elif (rgb.shape[1], rgb.shape[0]) != full:
                     raise SceneError(
                         f"{path}: frame {index} changes size; re-encode the video at one size"
                     )
                 # resized as it is decoded: a long clip never sits in memory at full size
-                frames.append(_to_working_size(rgb, _working_size(full, cfg.width)))
+                frames.append(_to_working_size(rgb, size))
                 names.append(f"{index:05d}.png")
                 if cfg.max_frames and len(frames) >= cfg.max_frames:
                     break
@@ -392,7 +389,7 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
         )
     assert full is not None
     video = _make_video(
-        np.stack(frames), names, None, full, cfg, str(path), fps if fps and fps > 0 else None
+        np.stack(frames), names, None, full, str(path), fps if fps and fps > 0 else None
     )
     return Scene(video, None, None, notes)
 
