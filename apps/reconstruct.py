@@ -18,7 +18,7 @@ from pathlib import Path
 
 import _bootstrap  # noqa: F401
 
-from stillsplat.config import ConfigError, add_config_arguments, load_config
+from common.config import ConfigError, add_config_arguments, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -38,8 +38,8 @@ from segmentation.training import (
     pixel_validation,
     train,
 )
-from stillsplat.config import add_config_arguments, load_config, save_config, to_dict
-from stillsplat.io import atomic_write_json
+from common.config import add_config_arguments, load_config, save_config, to_dict
+from common.atomic import atomic_write_json
 
 
 def main() -> None:
@@ -110,7 +110,7 @@ def print_figures(final: dict, pixels: dict) -> None:
 def validate_only(cfg: TrainConfig, out: Path, progress: bool) -> None:
     """Recompute the validation figures of the weights in ``out`` and rewrite them."""
     from segmentation.masks import load_classifier
-    from stillsplat.io import read_json
+    from common.atomic import read_json
 
     if not out.is_file():
         raise SystemExit(f"{out} does not exist: train the weights first (without --validate-only)")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from stillsplat.io import atomic_write_json, atomic_write_text
+from common.atomic import atomic_write_json, atomic_write_text
 
 SYNTHETIC_MOTIONS = ("sideways", "orbit", "forward", "pan")
 

@@ -18,7 +18,7 @@ import cv2  # noqa: F401  load OpenCV before pycolmap: the other order breaks cv
 import numpy as np
 
 from recon.types import Cameras, SparsePoints
-from stillsplat.io import atomic_dir
+from common.atomic import atomic_dir
 
 _PINHOLE_MODELS = {"SIMPLE_PINHOLE", "PINHOLE"}
 

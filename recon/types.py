@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from stillsplat.io import atomic_write_json, read_json
+from common.atomic import atomic_write_json, read_json
 
 
 @dataclass

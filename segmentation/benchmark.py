@@ -29,8 +29,8 @@ import numpy as np
 from segmentation.baseline import BaselineConfig, baseline_masks
 from segmentation.masks import SegmentationConfig, segment_video
 from segmentation.metrics import METRICS, mean_metrics, sequence_metrics
-from stillsplat.config import add_config_arguments, load_config, save_config
-from stillsplat.io import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
+from common.config import add_config_arguments, load_config, save_config
+from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 
 
 @dataclass

@@ -82,8 +82,8 @@ class SegmentationConfig:
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
     """Write weights + the configs they were trained with (atomic)."""
-    from stillsplat.config import to_dict
-    from stillsplat.io import atomic_path
+    from common.config import to_dict
+    from common.atomic import atomic_path
 
     state = {k: v.detach().cpu().half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
     payload = {"state_dict": state, "network": to_dict(model.cfg), "features": to_dict(features), "info": info}
@@ -108,7 +108,7 @@ def weights_digest(path: str | Path | None = None) -> str | None:
 
 def load_classifier(path: str | Path | None = None, device: str | torch.device | None = None) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
     """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config, info)."""
-    from stillsplat.config import _build
+    from common.config import build_config
 
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.is_file():
@@ -121,8 +121,8 @@ def load_classifier(path: str | Path | None = None, device: str | torch.device |
     except Exception as e:  # unpickling errors come in many types
         raise ValueError(f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere") from e
     try:
-        net_cfg = _build(NetworkConfig, payload["network"])
-        feat_cfg = _build(FeatureConfig, payload["features"])
+        net_cfg = build_config(NetworkConfig, payload["network"])
+        feat_cfg = build_config(FeatureConfig, payload["features"])
         model = TrajectoryClassifier(net_cfg)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
     except (KeyError, RuntimeError, ValueError) as e:

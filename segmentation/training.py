@@ -24,7 +24,7 @@ from tqdm import tqdm
 from segmentation.features import FeatureConfig
 from segmentation.network import NetworkConfig, TrajectoryClassifier, count_parameters
 from segmentation.synthdata import SynthDataConfig, TrainingWindow, make_training_window
-from stillsplat.io import atomic_save_npz
+from common.atomic import atomic_save_npz
 
 
 @dataclass
@@ -61,7 +61,7 @@ def _cache_key(cfg: TrainConfig) -> str:
     import hashlib
 
     from segmentation.synthdata import available_sources
-    from stillsplat.config import to_dict
+    from common.config import to_dict
 
     # the real-pipeline stages that exist change which geometry the windows were made from
     text = json.dumps({"data": to_dict(cfg.data), "features": to_dict(cfg.features), "sources": available_sources()}, sort_keys=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from stillsplat.io import atomic_write_json, atomic_write_text
+from common.atomic import atomic_write_json, atomic_write_text
 
 DEFAULT_CONFIGS = "20k@427x240,50k@427x240,100k@427x240,50k@854x480"
 REFERENCE_CONFIG = "1k@107x60"

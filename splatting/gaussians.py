@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from stillsplat.io import atomic_path
+from common.atomic import atomic_path
 
 Params = dict[str, Tensor]
 

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from recon.projection import backproject, project
 from splatting.gaussians import Params, new_params
 
 
@@ -22,31 +23,6 @@ class InitConfig:
     scale_neighbours: int = 3  # initial scale = scale_factor x RMS distance to this many nearest points
     scale_factor: float = 1.0
     sh_degree: int = 3
-
-
-def backproject(depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-    """World points [M, 3] of pixels (us, vs) (integer indices, centres at +0.5) with depth [H, W]."""
-    z = depth[vs, us].astype(np.float64)
-    x = (us + 0.5 - K[0, 2]) / K[0, 0] * z
-    y = (vs + 0.5 - K[1, 2]) / K[1, 1] * z
-    pc = np.stack([x, y, z], axis=1)
-    T_world_cam = np.linalg.inv(T_cam_world)
-    return pc @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-
-
-def project(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int):
-    """World points [P, 3] into one view: (camera points [P, 3], normalised x, y [P], pixel
-    indices u, v [P], inside [P] bool = in front of the camera and inside the image). Values of
-    points that are not ``inside`` are meaningless."""
-    pc = xyz @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    z = pc[:, 2]
-    front = z > 1e-6
-    zs = np.where(front, z, 1.0)
-    xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
-    u = np.floor(xn * K[0, 0] + K[0, 2]).astype(np.int64)
-    v = np.floor(yn * K[1, 1] + K[1, 2]).astype(np.int64)
-    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    return pc, xn, yn, u, v, inside
 
 
 def off_mask(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
@@ -138,7 +114,7 @@ def init_from_depth(
     means = torch.from_numpy(xyz.astype(np.float32))
     colors = torch.from_numpy(rgb.astype(np.float32) / 255.0)
     # The log is taken here, in numpy, not by torch's threaded CPU log: as a process's first op on
-    # the worker threads it now and then came out wrong (stillsplat/cputhreads.py), and the
+    # the worker threads it now and then came out wrong (common/threads.py), and the
     # starting model, and with it the training, then differed between runs.
     log_scales = torch.from_numpy(np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
     return new_params(

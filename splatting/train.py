@@ -20,8 +20,8 @@ from splatting import strategy
 from splatting.gaussians import Params, activate, check_params, colors_from_sh, sh_degree_of
 from splatting.losses import photometric_loss, psnr
 from splatting.rasterize import RasterSettings, RenderOutput, rasterize
-from stillsplat.cputhreads import warm_up as warm_up_threads
-from stillsplat.io import atomic_path
+from common.threads import warm_up as warm_up_threads
+from common.atomic import atomic_path
 
 
 @dataclass
@@ -243,7 +243,7 @@ def train(
     later call with the same path resumes from it (same result as an uninterrupted run).
     ``callback(step, params)`` is called after every iteration."""
     cfg = cfg or TrainConfig()
-    warm_up_threads()  # a resumed run must compute what the interrupted one did (stillsplat/cputhreads.py)
+    warm_up_threads()  # a resumed run must compute what the interrupted one did (common/threads.py)
     check_params(params)
     dev, dt = params["means"].device, params["means"].dtype
     images = views.images.to(dev, dt)

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stillsplat.io import atomic_write_json, atomic_write_text, read_json
+from common.atomic import atomic_write_json, atomic_write_text, read_json
 
 ROOT = Path(__file__).resolve().parents[1]
 DAS3R_SPLIT = [
@@ -64,7 +64,7 @@ def run_sequence(
     import torch
 
     from splatting.losses import psnr, ssim
-    from stillsplat.config import load_config
+    from common.config import load_config
     from stillsplat.pipeline import PipelineConfig, run_pipeline
 
     torch.set_num_threads(
@@ -259,7 +259,7 @@ def _cpu(r: dict) -> float:
 
 
 def _preset_summary(preset: str, overrides: list[str]) -> dict:
-    from stillsplat.config import load_config
+    from common.config import load_config
     from stillsplat.pipeline import PipelineConfig
 
     cfg = load_config(PipelineConfig, preset, overrides)
@@ -404,7 +404,7 @@ def resolve_preset(preset: str) -> str:
 
 
 def run(args: argparse.Namespace) -> None:
-    from stillsplat.config import ConfigError, load_config
+    from common.config import ConfigError, load_config
     from stillsplat.pipeline import PipelineConfig
 
     if args.davis_root is None:

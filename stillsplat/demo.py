@@ -17,8 +17,8 @@ from pathlib import Path
 from recon.evaluate import camera_errors
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
-from stillsplat.config import to_dict
-from stillsplat.io import atomic_write_json, read_json
+from common.config import to_dict
+from common.atomic import atomic_write_json, read_json
 from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
 
 

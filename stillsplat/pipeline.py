@@ -39,9 +39,9 @@ from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
 from splatting.losses import psnr, ssim
 from splatting.train import TrainConfig, TrainViews, render_views, train
-from stillsplat.config import save_config, to_dict
-from stillsplat.cputhreads import warm_up as warm_up_threads
-from stillsplat.io import (
+from common.config import save_config, to_dict
+from common.threads import warm_up as warm_up_threads
+from common.atomic import (
     atomic_dir,
     atomic_save_npz,
     atomic_write_image,
@@ -169,7 +169,7 @@ class Pipeline:
     # -- stages ---------------------------------------------------------------------------------
 
     def run(self) -> dict:
-        warm_up_threads()  # before any stage's torch work (stillsplat/cputhreads.py)
+        warm_up_threads()  # before any stage's torch work (common/threads.py)
         self.out.mkdir(parents=True, exist_ok=True)
         # the folders the stages write into (what is written inside a temporary folder goes with it)
         leftovers = remove_leftovers(self.out) + remove_leftovers(self.out / "cache")

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from stillsplat.io import atomic_write_json
+from common.atomic import atomic_write_json
 
 
 def fingerprint(*parts: Any) -> str:

@@ -19,12 +19,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from common.atomic import atomic_dir, atomic_save_npz, atomic_write_image, atomic_write_json
+from recon.projection import backproject, project
 from recon.synthetic.raycast import Primitive, cast, cast_image, local_points, pixel_rays, surface
 from recon.synthetic.textures import sample
 from recon.synthetic.world import CAMERA_MOTIONS, OBJECT_KINDS, World, build_world
 from recon.tracks import grid_points
 from recon.types import Cameras, Tracks, Video
-from stillsplat.io import atomic_dir, atomic_save_npz, atomic_write_image, atomic_write_json
 
 
 @dataclass
@@ -76,7 +77,6 @@ class SyntheticClip:
         ``depth_tol`` (relative; else static geometry occludes it). A point that no frame sees
         cannot be reconstructed from the clip by any method.
         """
-        from splatting.init import backproject, project  # (imports torch: not at module load)
 
         N, H, W = self.static_depth.shape
         masks = self.video.gt_masks

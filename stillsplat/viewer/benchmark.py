@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from splatting.gaussians import save_ply
-from stillsplat.io import atomic_write_json, atomic_write_text
+from common.atomic import atomic_write_json, atomic_write_text
 from stillsplat.viewer import browser
 from stillsplat.viewer.app import Viewer
 from stillsplat.viewer.load import ViewerConfig, load_scene

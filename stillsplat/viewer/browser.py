@@ -190,7 +190,7 @@ def screenshot(
     Returns wall-clock seconds from the call: ``connect_s`` (page connected) and ``frame_s``
     (settled frame covering ``min_coverage`` of the page left of the panel).
     """
-    from stillsplat.io import atomic_path
+    from common.atomic import atomic_path
 
     t0 = time.monotonic()
     with headless_page(viewer.url, width=width, height=height, timeout_s=timeout_s) as page:

@@ -17,7 +17,7 @@ from segmentation.metrics import sequence_metrics
 from segmentation.network import count_parameters
 from segmentation.synthdata import SynthDataConfig, make_training_window
 from segmentation.training import _ap
-from stillsplat.config import _build
+from common.config import build_config
 
 
 def test_committed_weights_load_and_fit_the_budget():
@@ -37,7 +37,7 @@ def test_committed_weights_classify_synthetic_validation_clips():
     for the 20-clip validation figures (track AP 0.83, refined pixel IoU 56)."""
     model, feat_cfg, info = load_classifier()
     train_cfg = info["train_config"]
-    data_cfg = _build(SynthDataConfig, train_cfg["data"])
+    data_cfg = build_config(SynthDataConfig, train_cfg["data"])
     backbone = load_lite0()
     val_seed = int(train_cfg["val_seed"])
     seg = SegmentationConfig()  # the pipeline's splat and threshold

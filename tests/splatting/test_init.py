@@ -3,8 +3,9 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
+from recon.projection import backproject
 from splatting.gaussians import activate
-from splatting.init import InitConfig, backproject, init_from_depth, off_mask
+from splatting.init import InitConfig, init_from_depth, off_mask
 
 
 def scene(V=3, H=20, W=30):
@@ -15,13 +16,6 @@ def scene(V=3, H=20, W=30):
     depth = np.full((V, H, W), 4.0, np.float32)
     frames = np.random.default_rng(0).integers(0, 255, (V, H, W, 3), dtype=np.uint8)
     return frames, depth, K, T
-
-
-def test_backproject_pixel_centre():
-    K = np.array([[10.0, 0, 5], [0, 10.0, 5], [0, 0, 1]])
-    depth = np.full((10, 10), 2.0)
-    p = backproject(depth, K, np.eye(4), np.array([4]), np.array([4]))  # centre at (4.5, 4.5)
-    assert np.allclose(p, [[(4.5 - 5) / 10 * 2, (4.5 - 5) / 10 * 2, 2.0]])
 
 
 def test_points_lie_on_the_depth_plane_and_skip_dynamic_pixels():

@@ -15,7 +15,7 @@ import pytest
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
 from splatting.gaussians import load_ply
-from stillsplat.config import load_config
+from common.config import load_config
 from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
 
 REPO = Path(__file__).resolve().parents[2]

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from stillsplat.io import (
+from common.atomic import (
     atomic_dir,
     atomic_path,
     atomic_write_image,

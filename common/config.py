@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from stillsplat.io import atomic_write_text
+from common.atomic import atomic_write_text
 
 T = TypeVar("T")
 
@@ -85,7 +85,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return value
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a mapping of {tp.__name__} fields, got {value!r}")
-        return _build(tp, value, key)
+        return build_config(tp, value, key)
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -112,7 +112,10 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
-def _build(cls: type[T], data: dict, prefix: str = "") -> T:
+def build_config(cls: type[T], data: dict, prefix: str = "") -> T:
+    """``cls`` from a plain mapping (as :func:`to_dict` gives), every value checked against its
+    annotation; unknown keys and values of the wrong type raise :class:`ConfigError` naming the
+    key (``prefix`` is prepended to the key names in the messages)."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -184,7 +187,7 @@ def load_config(
             raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {path} must hold a mapping at the top level")
-        _build(cls, loaded)  # validate keys of the file itself, naming them
+        build_config(cls, loaded)  # validate keys of the file itself, naming them
         data = _merge(data, loaded)
     for text in overrides or []:
         keys, value = parse_override(text)
@@ -199,7 +202,7 @@ def load_config(
                 f"override {text!r}: unknown key {'.'.join(keys)}; valid here: {valid}"
             )
         node[keys[-1]] = value
-    return _build(cls, data)
+    return build_config(cls, data)
 
 
 def save_config(cfg: Any, path: str | Path) -> None:

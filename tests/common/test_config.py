@@ -3,7 +3,7 @@ from dataclasses import dataclass, field
 import pytest
 import yaml
 
-from stillsplat.config import ConfigError, load_config, save_config, to_dict
+from common.config import ConfigError, load_config, save_config, to_dict
 
 
 @dataclass
@@ -65,7 +65,7 @@ def test_the_set_example_in_the_help_is_a_valid_pipeline_setting():
     import argparse
     import re
 
-    from stillsplat.config import add_config_arguments
+    from common.config import add_config_arguments
     from stillsplat.pipeline import PipelineConfig
 
     parser = argparse.ArgumentParser()
