@@ -76,16 +76,11 @@ def photometric_loss(
     target: Tensor,
     weight: Tensor | None = None,
     ssim_lambda: float = 0.2,
-    *,
-    masked_ssim_windows: bool = False,
 ) -> Tensor:
     """(1 - lambda) L1 + lambda (1 - SSIM), each averaged with the per-pixel ``weight`` [H, W].
 
-    SSIM compares 11x11 windows, so the term of a static pixel also sees the colours of its
-    zero-weight (dynamic) neighbours and pulls the static scene towards them near every mask edge.
-    With ``masked_ssim_windows`` both images are blended towards the detached render where the
-    weight is below one, so that a zero-weight pixel enters every window as "render equals target"
-    and passes no gradient: the masked pixels are then excluded from the SSIM term as well.
+    The SSIM map is averaged with the weights; SSIM compares 11x11 windows, so the term of a
+    weighted pixel still sees the colours of its zero-weight (dynamic) neighbours.
     """
     l1 = (render - target).abs().mean(-1)
     if weight is None:
@@ -94,9 +89,4 @@ def photometric_loss(
         l1 = (l1 * weight).sum() / weight.sum().clamp_min(1e-8)
     if ssim_lambda == 0:
         return l1
-    if weight is not None and masked_ssim_windows:
-        w = weight[..., None].to(render.dtype)
-        fixed = render.detach()
-        render = w * render + (1 - w) * fixed
-        target = w * target + (1 - w) * fixed
     return (1 - ssim_lambda) * l1 + ssim_lambda * (1 - ssim(render, target, weight))

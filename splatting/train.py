@@ -16,12 +16,12 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from common.atomic import atomic_path
+from common.threads import warm_up as warm_up_threads
 from splatting import strategy
 from splatting.gaussians import Params, activate, check_params, colors_from_sh, sh_degree_of
 from splatting.losses import photometric_loss, psnr
 from splatting.rasterize import RasterSettings, RenderOutput, rasterize
-from common.threads import warm_up as warm_up_threads
-from common.atomic import atomic_path
 
 
 @dataclass
@@ -30,10 +30,6 @@ class TrainConfig:
     sh_degree: int = 3  # highest SH degree used (params may hold more bands)
     sh_increase_every: int = 1000  # raise the active degree by one every this many iterations
     ssim_lambda: float = 0.2
-    # exclude zero-weight pixels from the SSIM windows of their neighbours too (photometric_loss):
-    # removes the ghosts the windows paint behind well-masked objects, but leaves the pixels of
-    # wrongly masked static regions with no signal at all (measured in README.md; off by default)
-    masked_ssim_windows: bool = False
     lr_means: float = 1.6e-4  # x scene scale, decayed exponentially to lr_means_final
     lr_means_final: float = 1.6e-6
     lr_scales: float = 5e-3
@@ -54,11 +50,6 @@ class TrainConfig:
     seed: int = 0  # in the pipeline, added to the top-level seed (which also draws the demo scene)
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
-    # after training, remove the Gaussians that put less than this share of their rendered weight
-    # on trained pixels (weight > 0.5) and the rest on masked ones (masked_contributions): a ghost
-    # of a moving object painted in by the SSIM windows or by pixels a mask missed now and then,
-    # which no loss removes where the object is masked. 0 = off (measured in README.md)
-    prune_masked_share: float = 0.0
     densify: strategy.DensifyConfig = field(default_factory=strategy.DensifyConfig)
 
 
@@ -103,7 +94,6 @@ class TrainResult:
     seconds: float  # wall time of the whole training, across resumes
     cpu_seconds: float  # process CPU time of the whole training, across resumes
     resumed_from: int = 0  # step of the checkpoint this call resumed from (0 = a fresh start)
-    pruned_masked: int = 0  # Gaussians removed after training by cfg.prune_masked_share
 
 
 def se3_exp(xi: Tensor) -> Tensor:
@@ -199,32 +189,6 @@ def _make_optimizers(
         if lr > 0 and params[name].numel() > 0:
             opts[name] = torch.optim.Adam([params[name]], lr=lr, eps=1e-15)
     return opts
-
-
-def masked_contributions(
-    params: Params, T_cam_world: Tensor, K: Tensor, trained: Tensor, width: int, height: int
-) -> tuple[Tensor, Tensor]:
-    """Per Gaussian [N], its rendered weight (staticness x alpha x transmittance, summed over the
-    pixels of all views) on the pixels where ``trained`` [V, H, W] bool is true, and on the others:
-    the gradients of the two masked sums of a render whose colours are per-Gaussian probes."""
-    act = activate({k: v.detach() for k, v in params.items()})
-    n = act.means.shape[0]
-    on = torch.zeros(n, dtype=act.means.dtype, device=act.means.device)
-    off = torch.zeros_like(on)
-    with torch.enable_grad():
-        for v in range(len(K)):
-            a = torch.ones_like(on, requires_grad=True)
-            b = torch.ones_like(on, requires_grad=True)
-            probe = torch.stack([a, b, torch.zeros_like(on)], 1)
-            out = rasterize(
-                act.means, act.quats, act.scales, act.opacities, probe, act.staticness,
-                T_cam_world[v], K[v], width, height,
-            )
-            m = trained[v].to(out.color.dtype)
-            ((out.color[..., 0] * m).sum() + (out.color[..., 1] * (1 - m)).sum()).backward()
-            on += a.grad
-            off += b.grad
-    return on, off
 
 
 def train(
@@ -333,7 +297,6 @@ def train(
             images[v],
             None if weights is None else weights[v],
             cfg.ssim_lambda,
-            masked_ssim_windows=cfg.masked_ssim_windows,
         )
         loss.backward()
         if out.means2d.grad is not None:
@@ -372,20 +335,13 @@ def train(
             callback(step, params)
     bar.close()
     if ckpt is not None:
-        save(cfg.iterations)  # before the pruning, which a resumed call then repeats exactly
+        save(cfg.iterations)
     with torch.no_grad():
         T_final = (
             torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] for i in range(V)])
             if cfg.pose_refine
             else T0
         )
-    pruned = 0
-    if cfg.prune_masked_share > 0 and weights is not None:
-        trained, masked = masked_contributions(params, T_final, K_all, weights > 0.5, W, H)
-        ghost = (masked > 0) & (trained < cfg.prune_masked_share * (trained + masked))
-        if bool(ghost.any()) and not bool(ghost.all()):
-            params = {k: v.detach()[~ghost] for k, v in params.items()}
-            pruned = int(ghost.sum())
     wall, cpu = elapsed()
     return TrainResult(
         params={k: v.detach() for k, v in params.items()},
@@ -394,5 +350,4 @@ def train(
         seconds=wall,
         cpu_seconds=cpu,
         resumed_from=start_step,
-        pruned_masked=pruned,
     )

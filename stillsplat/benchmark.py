@@ -63,8 +63,8 @@ def run_sequence(
     """Three trainings of one scene and their comparison; returns the sequence's results."""
     import torch
 
-    from splatting.losses import psnr, ssim
     from common.config import load_config
+    from splatting.losses import psnr, ssim
     from stillsplat.pipeline import PipelineConfig, run_pipeline
 
     torch.set_num_threads(

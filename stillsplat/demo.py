@@ -14,11 +14,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from common.atomic import atomic_write_json, read_json
+from common.config import to_dict
 from recon.evaluate import camera_errors
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
-from common.config import to_dict
-from common.atomic import atomic_write_json, read_json
 from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
 
 

@@ -27,6 +27,16 @@ import cv2
 import numpy as np
 import torch
 
+from common.atomic import (
+    atomic_dir,
+    atomic_save_npz,
+    atomic_write_image,
+    atomic_write_json,
+    read_json,
+    remove_leftovers,
+)
+from common.config import save_config, to_dict
+from common.threads import warm_up as warm_up_threads
 from recon.depth import DepthConfig, estimate_depth
 from recon.io import SceneConfig, load_scene
 from recon.morphology import dilate_masks
@@ -39,16 +49,6 @@ from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
 from splatting.losses import psnr, ssim
 from splatting.train import TrainConfig, TrainViews, render_views, train
-from common.config import save_config, to_dict
-from common.threads import warm_up as warm_up_threads
-from common.atomic import (
-    atomic_dir,
-    atomic_save_npz,
-    atomic_write_image,
-    atomic_write_json,
-    read_json,
-    remove_leftovers,
-)
 from stillsplat.stages import StageRunner, fingerprint
 
 MaskMode = Literal["pred", "gt", "none"]
@@ -495,7 +495,6 @@ class Pipeline:
                 "train_wall_s": round(res.seconds, 2),
                 "train_cpu_s": round(res.cpu_seconds, 2),
                 "resumed_from_step": res.resumed_from,
-                "pruned_masked": res.pruned_masked,
             }
 
         self.runner.run("splat", fp, [path], run)

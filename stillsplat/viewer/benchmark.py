@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from splatting.gaussians import save_ply
 from common.atomic import atomic_write_json, atomic_write_text
+from splatting.gaussians import save_ply
 from stillsplat.viewer import browser
 from stillsplat.viewer.app import Viewer
 from stillsplat.viewer.load import ViewerConfig, load_scene

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.atomic import read_json
 from recon.types import Cameras
 from splatting.gaussians import Params, covariances, load_ply
-from common.atomic import read_json
 
 DYNAMIC_BELOW = 0.5  # a Gaussian is judged dynamic when sigmoid(staticness) < this
 MIN_OPACITY = 1.0 / 255.0  # fainter Gaussians round to zero in the viewer's 8-bit opacity

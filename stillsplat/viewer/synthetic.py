@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 from recon.types import Cameras
 from splatting.gaussians import logit, new_params, save_ply
-from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 
 
 def _plane(rng: np.random.Generator, n: int, origin, u, v) -> tuple[np.ndarray, np.ndarray]:

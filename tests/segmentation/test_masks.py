@@ -1,4 +1,3 @@
-import dataclasses
 
 import cv2
 import numpy as np
@@ -12,10 +11,8 @@ from segmentation.masks import (
     classify_windows,
     coarse_probabilities,
     load_classifier,
-    propagate_along_tracks,
     save_classifier,
     segment_video,
-    temporal_vote,
     track_spacing,
     window_spacing,
 )
@@ -152,8 +149,6 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
     assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
     assert np.all(masks.final[masks.coarse > cfg.threshold])  # refinement only adds to the coarse mask
-    voted = segment_video(video, tracks, cams, depth, dataclasses.replace(cfg, temporal_vote=True), model=model)
-    assert np.array_equal(voted.final, temporal_vote(masks.final, frames, cfg.vote_radius, cfg.vote_share))
     with pytest.raises(ValueError, match="frames"):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 
@@ -187,149 +182,11 @@ def test_classify_windows_splits_large_windows(scene):
     whole = classify_windows(model, wins, max_tracks=100000)
     assert whole[0].shape == (len(wins[0]),) and ((whole[0] >= 0) & (whole[0] <= 1)).all()
     split = classify_windows(model, wins, max_tracks=50)
-    assert split[0].shape == whole[0].shape
-
-
-def _moving_square_clip(n=9, h=60, w=80, size=16, speed=3):
-    """A textured square sliding over a textured, still background: frames and true masks."""
-    rng = np.random.default_rng(0)
-    bg = cv2.GaussianBlur(rng.uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), 1.5)
-    fg = cv2.GaussianBlur(rng.uniform(0, 255, (size, size, 3)).astype(np.float32), (0, 0), 1.0)
-    frames, truth = [], []
-    for t in range(n):
-        f, m = bg.copy(), np.zeros((h, w), bool)
-        x0, y0 = 10 + speed * t, 20
-        f[y0 : y0 + size, x0 : x0 + size] = fg
-        m[y0 : y0 + size, x0 : x0 + size] = True
-        frames.append(np.clip(f, 0, 255).astype(np.uint8))
-        truth.append(m)
-    return np.stack(frames), np.stack(truth)
-
-
-def _iou(a, b):
-    return (a & b).sum() / max((a | b).sum(), 1)
-
-
-def test_temporal_vote_fills_a_lost_frame_and_drops_a_lone_blob():
-    frames, truth = _moving_square_clip()
-    masks = truth.copy()
-    masks[4] = False  # the object lost in one frame
-    masks[6, 45:55, 5:15] = True  # a false positive on the background in another
-    out = temporal_vote(masks, frames, radius=4, share=0.5)
-    assert _iou(out[4], truth[4]) > 0.8
-    assert not out[6, 45:55, 5:15].any()
-    assert all(_iou(out[t], truth[t]) > 0.8 for t in range(len(truth)))
-    # a mask that every frame agrees on is kept as it is
-    assert _iou(temporal_vote(truth, frames)[2], truth[2]) > 0.9
-    # nothing to vote with
-    assert np.array_equal(temporal_vote(masks[:1], frames[:1]), masks[:1])
-    with pytest.raises(ValueError, match="disagree"):
-        temporal_vote(masks, frames[:3])
-
-
-def _square_tracks(n, size=16, speed=3, step=2):
-    """Tracks on a grid over the moving square of _moving_square_clip and over the background."""
-    ys, xs = np.mgrid[1:60:step, 1:80:step]
-    bg = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32)
-    fy, fx = np.mgrid[1:size:step, 1:size:step]
-    fg0 = np.stack([fx.ravel() + 10, fy.ravel() + 20], -1).astype(np.float32)
-    xy = np.concatenate([np.repeat(bg[None], n, 0), np.stack([fg0 + [speed * t, 0] for t in range(n)])], 1)
-    vis = np.ones(xy.shape[:2], bool)
-    # background tracks under the square are hidden in that frame
-    inside = (xy[:, : len(bg), 0] >= 10 + speed * np.arange(n)[:, None]) & (xy[:, : len(bg), 0] < 10 + size + speed * np.arange(n)[:, None])
-    inside &= (xy[:, : len(bg), 1] >= 20) & (xy[:, : len(bg), 1] < 20 + size)
-    vis[:, : len(bg)] &= ~inside
-    return Tracks(xy, vis), len(bg)
-
-
-def test_propagation_along_tracks_spreads_an_object_seen_moving_in_part_of_the_clip():
-    frames, truth = _moving_square_clip()
-    n = len(frames)
-    tracks, nbg = _square_tracks(n)
-    masks = truth.copy()
-    masks[5:] = False  # the classifier saw the square moving in the first five frames only
-    masks[2, 45:55, 5:15] = True  # and a background blob in one frame
-    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
-    out = propagate_along_tracks(masks, tracks, frames, cfg)
-    assert all(_iou(out[t], truth[t]) > 0.7 for t in range(5, n))
-    assert not out[2, 45:55, 5:15].any()  # a blob in one frame of nine stays out
-    # a share above what the masks hold (5 of 9 frames) spreads nothing
-    assert not propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_share=0.6)).any()
-    # tracks shorter than propagate_min_frames are left alone
-    assert not propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_min_frames=10)).any()
-    assert not propagate_along_tracks(np.zeros_like(masks), tracks, frames, cfg).any()
-    with pytest.raises(ValueError, match="disagree"):
-        propagate_along_tracks(masks[:3], tracks, frames[:3], cfg)
-
-
-def test_propagation_leaves_out_the_frames_where_a_track_has_drifted_off_the_object():
-    frames, truth = _moving_square_clip()
-    n = len(frames)
-    frames[:, 42:56, 58:74] = (30, 60, 200)  # a flat blue patch of background, away from the square
-    tracks, nbg = _square_tracks(n)
-    bg = tracks.xy[0, :nbg]
-    off_patch = ~((bg[:, 0] >= 56) & (bg[:, 0] < 76) & (bg[:, 1] >= 40) & (bg[:, 1] < 58))
-    keep = np.r_[np.flatnonzero(off_patch), np.arange(nbg, tracks.xy.shape[1])]
-    # tracks that follow the square for five frames, then stick to the patch (flow drifting off it)
-    py, px = np.mgrid[43:55:2, 59:73:2]
-    patch = np.stack([px.ravel(), py.ravel()], -1).astype(np.float32)
-    on_square = patch - [47, 21]  # x 12-24, y 22-32 in the square's first frame
-    drift = np.stack([on_square + [3 * t, 0] if t < 5 else patch for t in range(n)])
-    xy = np.concatenate([tracks.xy[:, keep], drift], 1)
-    vis = np.concatenate([tracks.visible[:, keep], np.ones(drift.shape[:2], bool)], 1)
-    masks = truth.copy()
-    masks[5:] = False
-    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
-    gated = propagate_along_tracks(masks, Tracks(xy, vis), frames, cfg)
-    ungated = propagate_along_tracks(masks, Tracks(xy, vis), frames, dataclasses.replace(cfg, propagate_colour_tol=None))
-    assert ungated[5:, 44:54, 60:72].all()  # without the colour check the patch turns dynamic
-    assert not gated[5:, 42:56, 58:74].any()  # its colour is not the square's: it stays static
-    assert all(_iou(gated[t], truth[t]) > 0.7 for t in range(5, n))  # the square still spreads
-
-
-def test_propagation_reaches_tracks_seeded_on_the_object_later_through_their_co_moving_neighbours():
-    n = 12
-    frames, truth = _moving_square_clip(n=n)
-    tracks, nbg = _square_tracks(n)
-    xy, vis = tracks.xy.copy(), tracks.visible.copy()
-    vis[8:, nbg:] = False  # the square's first tracks end in frame 7
-    # new tracks on the square from frame 2 on, between the first ones: inside the masks in two of
-    # their ten frames, too few to be propagated by their own share
-    late = xy[:, nbg:] + 1.0
-    late_vis = np.zeros(late.shape[:2], bool)
-    late_vis[2:] = True
-    tracks = Tracks(np.concatenate([xy, late], 1), np.concatenate([vis, late_vis], 1))
-    masks = truth.copy()
-    masks[4:] = False  # the classifier saw the square moving in the first four frames only
-    cfg = SegmentationConfig(propagate_share=0.4, propagate_min_frames=6)
-    alone = propagate_along_tracks(masks, tracks, frames, cfg)
-    assert not alone[8:].any()  # no propagated track is left on the square after frame 7
-    co = propagate_along_tracks(masks, tracks, frames, dataclasses.replace(cfg, propagate_comotion=0.01))
-    assert all(_iou(co[t], truth[t]) > 0.7 for t in range(n)), [round(_iou(co[t], truth[t]), 2) for t in range(n)]
-    assert not (co & ~truth).any(axis=0)[:, :5].any()  # the still background next to it does not move with it
-    assert (co & ~truth).sum() < 0.1 * truth.sum()
-
-
-def test_segment_video_seeds_the_refinement_with_the_propagated_pixels(scene, monkeypatch):
-    import segmentation.masks as masks_mod
-
-    tracks, cams, depth, _ = scene(n=8)
-    frames = np.random.default_rng(1).integers(0, 255, (8, cams.height, cams.width, 3), dtype=np.uint8)
-    video = Video(frames, [f"{i}" for i in range(8)])
-    torch.manual_seed(0)
-    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
-    calls = []
-
-    def spy(seeds, tr, fr, cfg):
-        calls.append(seeds.copy())
-        out = np.zeros_like(seeds)
-        out[:, 2:6, 3:9] = True
-        return out
-
-    monkeypatch.setattr(masks_mod, "propagate_along_tracks", spy)
-    cfg = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
-    off = segment_video(video, tracks, cams, depth, cfg, model=model)
-    assert not calls  # off by default
-    on = segment_video(video, tracks, cams, depth, dataclasses.replace(cfg, propagate=True), model=model)
-    assert len(calls) == 1 and np.array_equal(calls[0], off.coarse > cfg.threshold)  # from the coarse mask
-    assert on.final[:, 2:6, 3:9].all() and np.array_equal(on.coarse, off.coarse)
+    assert len(wins[0]) > 100 and split[0].shape == whole[0].shape
+    # each slice of 50 tracks is classified on its own, and the slices together cover the window
+    wf = wins[0]
+    for s in range(0, len(wf), 50):
+        with torch.no_grad():
+            logits = model(*(torch.from_numpy(a[s : s + 50])[None] for a in (wf.traj, wf.visible, wf.sem)))
+        assert np.allclose(split[0][s : s + 50], torch.sigmoid(logits[0]).numpy(), atol=1e-6)
+    assert not np.allclose(split[0], whole[0], atol=1e-4)  # the tracks of a call attend to each other

@@ -55,22 +55,3 @@ def test_weighted_loss_ignores_zero_weight_pixels():
 def test_ssim_shape_error():
     with pytest.raises(ValueError, match="ssim"):
         ssim(torch.zeros(4, 4, 3), torch.zeros(4, 5, 3))
-
-
-def test_weighted_ssim_term_ignores_zero_weight_pixels_inside_windows():
-    # the target differs from the render only on zero-weight rows; SSIM windows of the static rows
-    # next to them must not see the difference, and no gradient may reach the masked rows
-    g = torch.Generator().manual_seed(1)
-    a = torch.rand(24, 24, 3, generator=g).requires_grad_(True)
-    b = a.detach().clone()
-    b[:6] = 1 - b[:6]
-    w = torch.ones(24, 24)
-    w[:6] = 0
-    loss = photometric_loss(a, b, w, ssim_lambda=1.0, masked_ssim_windows=True)
-    assert loss.item() == pytest.approx(0.0, abs=1e-6)
-    # by default the windows of the static rows next to the masked ones do see the difference
-    assert photometric_loss(a, b, w, ssim_lambda=1.0).item() > 0.01
-    c = (a.detach() + 0.05 * torch.randn(24, 24, 3, generator=g)).requires_grad_(True)
-    photometric_loss(c, b, w, ssim_lambda=1.0, masked_ssim_windows=True).backward()
-    assert float(c.grad[:6].abs().max()) == 0.0
-    assert float(c.grad[6:].abs().max()) > 0.0

@@ -10,7 +10,6 @@ from splatting.strategy import DensifyConfig
 from splatting.train import (
     TrainConfig,
     TrainViews,
-    masked_contributions,
     render,
     render_views,
     scene_scale,
@@ -206,29 +205,6 @@ def test_loss_weights_exclude_pixels(dataset):
     assert p_masked > p_plain + 5
 
 
-def test_masked_ssim_windows_make_masked_pixels_carry_no_information(dataset):
-    # an "object" over the same pixels of every view, masked out: with masked SSIM windows the
-    # model cannot depend on what the masked pixels hold; by default the SSIM windows of their
-    # neighbours still see them
-    gt, Ts, Ks, imgs = dataset
-    clean = imgs[:6]
-    corrupted = clean.clone()
-    corrupted[:, 10:30, 20:45] = torch.tensor([1.0, 0.0, 1.0])
-    weights = torch.ones(6, H, W)
-    weights[:, 10:30, 20:45] = 0
-    base = dict(iterations=40, densify=DensifyConfig(enabled=False), **FAST)
-
-    def fit(images, masked_windows):
-        cfg = TrainConfig(masked_ssim_windows=masked_windows, **base)
-        return train(perturbed(gt), TrainViews(images, Ks[:6], Ts[:6], weights), cfg, progress=False)
-
-    on_clean, on_corrupted = fit(clean, True), fit(corrupted, True)
-    for k in on_clean.params:
-        assert torch.equal(on_clean.params[k], on_corrupted.params[k]), k
-    off_clean, off_corrupted = fit(clean, False), fit(corrupted, False)
-    assert not torch.equal(off_clean.params["sh0"], off_corrupted.params["sh0"])
-
-
 def test_random_background_makes_a_covering_scene_opaque():
     # a wall behind the test scene covers every pixel, as a photograph's scene does: trained from
     # half-transparent Gaussians against black, the model can leave its surfaces see-through; against
@@ -301,28 +277,3 @@ def test_views_shape_checks():
             torch.eye(4).expand(2, 4, 4),
             torch.ones(2, 4, 4),
         )
-
-
-def test_pruning_removes_a_gaussian_seen_only_through_masked_pixels(dataset):
-    gt, Ts, Ks, imgs = dataset
-    Ts, Ks = Ts[:4], Ks[:4]
-    # the scene plus one large Gaussian close to the cameras' common target, which the masks
-    # cover in every view: it gets no L1 signal, and nothing removes it during training
-    ghost = new_params(torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 1.0]]), torch.full((1, 3), 0.15), opacity=0.9)
-    params = {k: torch.cat([gt[k], ghost[k]]) for k in gt}
-    weights = torch.ones(4, H, W)
-    for v in range(4):
-        r = render(ghost, Ts[v], Ks[v], W, H)
-        weights[v][r.alpha > 0.01] = 0.0
-    views = TrainViews(imgs[:4], Ks, Ts, weights)
-    on, off = masked_contributions(params, Ts, Ks, weights > 0.5, W, H)
-    assert on.shape == (151,) and off[-1] > 0 and on[-1] < 0.05 * off[-1]  # its faint rim is trained
-    assert torch.all(on + off >= 0)
-    cfg = TrainConfig(iterations=0, densify=DensifyConfig(enabled=False), **FAST)
-    kept = train(params, views, cfg, progress=False)
-    assert kept.params["means"].shape[0] == 151 and kept.pruned_masked == 0  # off by default
-    pruned = train(params, views, TrainConfig(iterations=0, prune_masked_share=0.05, densify=DensifyConfig(enabled=False), **FAST), progress=False)
-    assert pruned.pruned_masked >= 1 and pruned.params["means"].shape[0] == 151 - pruned.pruned_masked
-    assert not any(torch.allclose(m, torch.zeros(3)) for m in pruned.params["means"])  # the ghost is gone
-    # without weights there is nothing to tell a ghost by
-    assert train(params, TrainViews(imgs[:4], Ks, Ts), TrainConfig(iterations=0, prune_masked_share=0.05, **FAST), progress=False).pruned_masked == 0
