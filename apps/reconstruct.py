@@ -49,8 +49,12 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"masks={args.masks}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
+    if args.demo:
+        from stillsplat.demo import DemoPipelineConfig as config_class
+    else:
+        config_class = PipelineConfig
     try:
-        cfg = load_config(PipelineConfig, preset, overrides)
+        cfg = load_config(config_class, preset, overrides)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

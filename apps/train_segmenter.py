@@ -28,6 +28,8 @@ from pathlib import Path
 import _bootstrap  # noqa: F401
 import torch
 
+from common.atomic import atomic_write_json
+from common.config import add_config_arguments, load_config, save_config, to_dict
 from segmentation.masks import save_classifier
 from segmentation.synthdata import available_sources
 from segmentation.training import (
@@ -38,8 +40,6 @@ from segmentation.training import (
     pixel_validation,
     train,
 )
-from common.config import add_config_arguments, load_config, save_config, to_dict
-from common.atomic import atomic_write_json
 
 
 def main() -> None:
@@ -109,8 +109,8 @@ def print_figures(final: dict, pixels: dict) -> None:
 
 def validate_only(cfg: TrainConfig, out: Path, progress: bool) -> None:
     """Recompute the validation figures of the weights in ``out`` and rewrite them."""
-    from segmentation.masks import load_classifier
     from common.atomic import read_json
+    from segmentation.masks import load_classifier
 
     if not out.is_file():
         raise SystemExit(f"{out} does not exist: train the weights first (without --validate-only)")

@@ -26,11 +26,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
+from common.config import add_config_arguments, load_config, save_config
 from segmentation.baseline import BaselineConfig, baseline_masks
 from segmentation.masks import SegmentationConfig, segment_video
 from segmentation.metrics import METRICS, mean_metrics, sequence_metrics
-from common.config import add_config_arguments, load_config, save_config
-from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 
 
 @dataclass
@@ -184,7 +184,6 @@ def run(args: argparse.Namespace) -> None:
     if missing:
         raise SystemExit(f"sequences {missing} are not in {seq_dir}")
     cfg = load_config(MaskBenchmarkConfig, args.config, args.overrides)
-    cfg.segmentation.progress = False
     progress = not args.quiet
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

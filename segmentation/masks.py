@@ -49,7 +49,6 @@ class SegmentationConfig:
     max_tracks: int = 4096  # tracks per classifier call (larger windows are split)
     tracks_per_window: int | None = None  # tracks classified per window; None = the weights' feature setting
     device: str | None = None  # torch device for the classifier and backbone; None = cpu
-    progress: bool = True
     features: FeatureConfig = field(default_factory=FeatureConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -57,8 +56,8 @@ class SegmentationConfig:
 
 def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
     """Write weights + the configs they were trained with (atomic)."""
-    from common.config import to_dict
     from common.atomic import atomic_path
+    from common.config import to_dict
 
     state = {k: v.detach().cpu().half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
     payload = {"state_dict": state, "network": to_dict(model.cfg), "features": to_dict(features), "info": info}
@@ -269,6 +268,7 @@ def segment_video(
     *,
     model: TrajectoryClassifier | None = None,
     backbone: torch.nn.Module | None = None,
+    progress: bool = False,
 ) -> Masks:
     """Coarse and refined dynamic masks at the resolution of the cameras (the working resolution)."""
     cfg = cfg or SegmentationConfig()
@@ -290,9 +290,9 @@ def segment_video(
         backbone = build_backbone(cfg.backbone).to(device)
     sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
-    probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=cfg.progress)
+    probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=progress)
     coarse = coarse_masks(windows, probs, frames, cfg)
     seeds = coarse > cfg.threshold
     segmenter = build_segmenter(cfg.refine)
-    final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=cfg.progress)
+    final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=progress)
     return Masks(coarse=coarse, final=final)

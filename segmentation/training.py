@@ -21,10 +21,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from common.atomic import atomic_save_npz
 from segmentation.features import FeatureConfig
 from segmentation.network import NetworkConfig, TrajectoryClassifier, count_parameters
 from segmentation.synthdata import SynthDataConfig, TrainingWindow, make_training_window
-from common.atomic import atomic_save_npz
 
 
 @dataclass
@@ -60,8 +60,8 @@ def _cache_key(cfg: TrainConfig) -> str:
     """Folder name that changes whenever the data or feature settings change."""
     import hashlib
 
-    from segmentation.synthdata import available_sources
     from common.config import to_dict
+    from segmentation.synthdata import available_sources
 
     # the real-pipeline stages that exist change which geometry the windows were made from
     text = json.dumps({"data": to_dict(cfg.data), "features": to_dict(cfg.features), "sources": available_sources()}, sort_keys=True)

@@ -12,6 +12,7 @@ the clip can recover it, so ``static_psnr_vs_truth_seen`` leaves it out and
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.atomic import atomic_write_json, read_json
@@ -22,8 +23,34 @@ from recon.types import Cameras
 from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
 
 
+@dataclass
+class DemoConfig:
+    """The generated scene of ``reconstruct.py --demo``."""
+
+    num_frames: int = 24
+    camera_motion: str = "orbit"  # a translating camera, so that depth is observable
+    num_objects: int = 2
+    height: int = 0  # 0 = 240/427 of the working width
+    # a typical handheld clip: a phone-like focal length, people-sized objects, a steady camera
+    focal_range: tuple[float, float] = (0.9, 1.3)  # focal length / image width
+    object_size_range: tuple[float, float] = (0.15, 0.4)  # apparent object height / image height
+    camera_speed_range: tuple[float, float] = (2.0, 5.0)  # background motion, pixels per frame
+    # object motion, pixels per frame: at 3 px a frame the largest object (40% of 180 px) moves its
+    # own size over the 24 frames, so that the background it covers shows in some frame (the
+    # generator's full range starts at 0.2 px a frame: an object that hides its background for good)
+    object_speed_range: tuple[float, float] = (3.0, 10.0)
+
+
+@dataclass
+class DemoPipelineConfig(PipelineConfig):
+    """The pipeline's settings plus the demo scene's (``--set demo.num_frames=48``); only a demo
+    run's ``config.yaml`` carries the ``demo`` section."""
+
+    demo: DemoConfig = field(default_factory=DemoConfig)
+
+
 def run_demo(
-    out: str | Path, cfg: PipelineConfig, *, force: bool = False, quiet: bool = False
+    out: str | Path, cfg: DemoPipelineConfig, *, force: bool = False, quiet: bool = False
 ) -> dict:
     """Generate the demo clip (deterministic in cfg.seed), reconstruct it, add the truth metrics."""
     out = Path(out)

@@ -65,28 +65,9 @@ class SplatConfig:
 
 
 @dataclass
-class DemoConfig:
-    """The built-in example scene of ``reconstruct.py --demo`` (see stillsplat/demo.py)."""
-
-    num_frames: int = 24
-    camera_motion: str = "orbit"  # a translating camera, so that depth is observable
-    num_objects: int = 2
-    height: int = 0  # 0 = 240/427 of the working width
-    # a typical handheld clip: a phone-like focal length, people-sized objects, a steady camera
-    focal_range: tuple[float, float] = (0.9, 1.3)  # focal length / image width
-    object_size_range: tuple[float, float] = (0.15, 0.4)  # apparent object height / image height
-    camera_speed_range: tuple[float, float] = (2.0, 5.0)  # background motion, pixels per frame
-    # object motion, pixels per frame: at 3 px a frame the largest object (40% of 180 px) moves its
-    # own size over the 24 frames, so that the background it covers shows in some frame (the
-    # generator's full range starts at 0.2 px a frame: an object that hides its background for good)
-    object_speed_range: tuple[float, float] = (3.0, 10.0)
-
-
-@dataclass
 class PipelineConfig:
     masks: str = "pred"  # pred | gt | none (plain 3DGS)
     seed: int = 0
-    demo: DemoConfig = field(default_factory=DemoConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     tracks: TrackConfig = field(default_factory=TrackConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
@@ -130,14 +111,6 @@ def _resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.nda
     if a.shape[2] == width and a.shape[1] == height:
         return a
     return np.stack([cv2.resize(x, (width, height), interpolation=interp) for x in a])
-
-
-def stage_config(cfg: Any) -> dict:
-    """The part of a config that a stage's fingerprint depends on (progress flags excluded)."""
-    d = to_dict(cfg)
-    if isinstance(d, dict):
-        d.pop("progress", None)
-    return d
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,7 +180,7 @@ class Pipeline:
             content.update(np.ascontiguousarray(scene.points.xyz, np.float64).data)
         fp = fingerprint(
             "frames",
-            stage_config(self.cfg.scene),
+            to_dict(self.cfg.scene),
             video.names,
             content.hexdigest(),
         )
@@ -266,7 +239,7 @@ class Pipeline:
 
     def stage_tracks(self, video: Video) -> Tracks:
         fp = fingerprint(
-            "tracks", self.fp["frames"], stage_config(self.cfg.tracks), str(self.geometry_from)
+            "tracks", self.fp["frames"], to_dict(self.cfg.tracks), str(self.geometry_from)
         )
         self.fp["tracks"] = fp
         path = self.out / "tracks.npz"
@@ -289,7 +262,7 @@ class Pipeline:
         fp = fingerprint(
             "cameras",
             self.fp["frames"],
-            stage_config(self.cfg.cameras),
+            to_dict(self.cfg.cameras),
             use_gt,
             str(self.geometry_from),
             self.fp["tracks"] if self.cfg.cameras.track_ba.enabled else None,
@@ -347,7 +320,7 @@ class Pipeline:
 
     def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
         fp = fingerprint(
-            "depth", self.fp["cameras"], self.fp["tracks"], stage_config(self.cfg.depth)
+            "depth", self.fp["cameras"], self.fp["tracks"], to_dict(self.cfg.depth)
         )
         self.fp["depth"] = fp
         path = self.out / "depth.npz"
@@ -376,7 +349,7 @@ class Pipeline:
 
     def stage_masks(self, video: Video, tracks: Tracks, cameras: Cameras, depth: Depth) -> Masks:
         mode = self.cfg.masks
-        seg_cfg = stage_config(self.cfg.segmentation) if mode == "pred" else None
+        seg_cfg = to_dict(self.cfg.segmentation) if mode == "pred" else None
         # the weights' content, not only their path: retrained weights replace the shipped file
         weights = weights_digest(self.cfg.segmentation.weights) if mode == "pred" else None
         fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg, weights)
@@ -386,8 +359,9 @@ class Pipeline:
 
         def run() -> dict:
             if mode == "pred":
-                seg = dataclasses.replace(self.cfg.segmentation, progress=not self.quiet)
-                m = segment_video(video, tracks, cameras, depth, seg)
+                m = segment_video(
+                    video, tracks, cameras, depth, self.cfg.segmentation, progress=not self.quiet
+                )
             elif mode == "gt":
                 gt = video.gt_masks.astype(bool)
                 m = Masks(coarse=gt.astype(np.float32), final=gt)
@@ -416,7 +390,7 @@ class Pipeline:
         self, video: Video, cameras: Cameras, points: SparsePoints, depth: Depth, masks: Masks
     ) -> None:
         sc = self.cfg.splat
-        fp = fingerprint("splat", self.fp["masks"], stage_config(sc), self.cfg.seed)
+        fp = fingerprint("splat", self.fp["masks"], to_dict(sc), self.cfg.seed)
         self.fp["splat"] = fp
         path = self.out / "gaussians.ply"
         ckpt = self.out / "cache" / f"train-{fp}.pt"

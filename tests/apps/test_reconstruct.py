@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 APP = REPO / "apps" / "reconstruct.py"
@@ -51,7 +52,8 @@ def test_demo_small(tmp_path):
     assert 0 <= cam_err["rot_err_deg_median"] <= cam_err["rot_err_deg_max"] < 180
     assert 0 <= cam_err["focal_err_rel"] < 10
     assert len(list((out / "renders").glob("*.png"))) == 6
-    assert (out / "config.yaml").is_file()
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["demo"]["num_frames"] == 6 and saved["scene"]["width"] == 128
 
 
 def test_training_seed_varies_the_training_alone(tmp_path):

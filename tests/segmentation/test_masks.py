@@ -144,7 +144,7 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     video = Video(frames, [f"{i}" for i in range(8)])
     torch.manual_seed(0)
     model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
-    cfg = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
+    cfg = SegmentationConfig(features=FeatureConfig(window=8))
     masks = segment_video(video, tracks, cams, depth, cfg, model=model)
     assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
     assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
@@ -168,9 +168,9 @@ def test_tracks_per_window_limits_the_classified_tracks(scene, monkeypatch):
         return real(model, windows, **kw)
 
     monkeypatch.setattr(masks_mod, "classify_windows", spy)
-    base = SegmentationConfig(progress=False, features=FeatureConfig(window=8))
+    base = SegmentationConfig(features=FeatureConfig(window=8))
     segment_video(video, tracks, cams, depth, base, model=model)
-    segment_video(video, tracks, cams, depth, SegmentationConfig(progress=False, features=FeatureConfig(window=8), tracks_per_window=50), model=model)
+    segment_video(video, tracks, cams, depth, SegmentationConfig(features=FeatureConfig(window=8), tracks_per_window=50), model=model)
     assert sizes[0] > 100 and 30 <= sizes[1] <= 50, sizes
 
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from common.config import build_config
 from recon.synthetic import make_clip
 from segmentation.backbone import load_lite0
 from segmentation.features import WindowFeatures
@@ -17,7 +18,6 @@ from segmentation.metrics import sequence_metrics
 from segmentation.network import count_parameters
 from segmentation.synthdata import SynthDataConfig, make_training_window
 from segmentation.training import _ap
-from common.config import build_config
 
 
 def test_committed_weights_load_and_fit_the_budget():
@@ -74,7 +74,7 @@ def test_committed_weights_segment_a_synthetic_validation_clip():
     flows: dict = {}
     tracks = compute_tracks(clip.video.frames, flows=flows)
     depth = estimate_depth(clip.video.frames, clip.cameras, flows=flows)
-    masks = segment_video(clip.video, tracks, clip.cameras, depth, SegmentationConfig(progress=False))
+    masks = segment_video(clip.video, tracks, clip.cameras, depth, SegmentationConfig())
     gt = clip.video.gt_masks
     assert 0.05 < gt.mean() < 0.5  # a moving object that neither vanishes nor fills the frame
     refined = sequence_metrics(masks.final, gt)

@@ -11,11 +11,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
+from common.config import load_config
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
 from splatting.gaussians import load_ply
-from common.config import load_config
 from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,7 +31,6 @@ TINY = [
     "splat.train.sh_degree=1",
     "splat.train.densify.start=10",
     "splat.train.densify.every=10",
-    "segmentation.progress=false",
 ]
 
 
@@ -71,6 +71,10 @@ def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
     metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
     check_outputs(tmp_path / "out", 6)
     assert "mask_metrics" in metrics and 0 <= metrics["mask_metrics"]["refined"]["iou"] <= 100
+    # the saved configuration holds what the stages depend on: no run flags, no demo scene
+    saved = yaml.safe_load((tmp_path / "out" / "config.yaml").read_text())
+    assert "demo" not in saved and "progress" not in saved["segmentation"]
+    assert saved["splat"]["train"]["iterations"] == 40
     assert np.isfinite(metrics["psnr_static_vs_input"])
 
 
