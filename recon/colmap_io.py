@@ -17,8 +17,8 @@ from pathlib import Path
 import cv2  # noqa: F401  load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
 import numpy as np
 
-from recon.types import Cameras, SparsePoints
 from common.atomic import atomic_dir
+from recon.types import Cameras, SparsePoints
 
 _PINHOLE_MODELS = {"SIMPLE_PINHOLE", "PINHOLE"}
 

@@ -128,6 +128,28 @@ def border_band(height: int, width: int, frac: float) -> np.ndarray:  # [H, W] b
     return band
 
 
+def camera_motion_px(
+    frames: np.ndarray, masks: np.ndarray | None = None, border_frac: float = 0.2
+) -> float:
+    """Median image motion (pixels) of the static pixels (masks known) or of the image border,
+    between the first frame and the next, a quarter-way, middle and last frames (the largest).
+
+    A pair whose flow finds no reliable match has moved too far to be matched directly; when no
+    pair matches at all the motion counts as the image diagonal, never as a still camera."""
+    n, h, w = frames.shape[:3]
+    keep = border_band(h, w, border_frac) if masks is None else ~masks[0]
+    motion = []
+    for b in sorted({1, n // 4, n // 2, n - 1} - {0}):
+        if b >= n:
+            continue
+        xa, xb = flow_matches(frames[0], frames[b], keep=keep)
+        if len(xa):
+            motion.append(float(np.median(np.linalg.norm(xb - xa, axis=1))))
+    if not motion:
+        return 0.0 if n < 2 else float(np.hypot(h, w))
+    return max(motion)
+
+
 @dataclass(frozen=True)
 class StaticCheckConfig:
     tol_px: float = 2.0  # a pixel is explained when its flow lands this close to the static segment

@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from recon.colmap_steps import bundle_adjust, quiet_colmap
 from recon.evaluate import rotation_differences_deg
 from recon.morphology import dilate_masks
+from recon.poses import normalize_gauge
 from recon.tracks import masks_at_tracks
 from recon.types import Cameras, SparsePoints, Tracks
 
@@ -119,8 +121,6 @@ def refine_with_tracks(
     (``info["accepted"]`` is False and ``info["reason"]`` says why)."""
     import pycolmap
 
-    from recon.sfm import _bundle_adjust, _quiet_colmap, normalize_gauge
-
     cfg = cfg or TrackBAConfig()
     n = len(cameras)
     if tracks.xy.shape[0] != n:
@@ -179,13 +179,13 @@ def refine_with_tracks(
     ba.ceres.solver_options.max_num_iterations = int(cfg.max_iterations)
     ba.ceres.solver_options.num_threads = int(cfg.threads) if cfg.threads > 0 else -1
     try:
-        with _quiet_colmap(False):
+        with quiet_colmap(False):
             # the points alone first: the SfM poses' best error, to compare the refined ones with
             ba.refine_rig_from_world = False
-            _bundle_adjust(rec, ba)
+            bundle_adjust(rec, ba)
             X_fit = _points(rec, pids)
             ba.refine_rig_from_world = True
-            _bundle_adjust(rec, ba)
+            bundle_adjust(rec, ba)
     except Exception as e:  # a failed adjustment leaves the SfM cameras as they are
         info["reason"] = f"bundle adjustment failed: {e}"
         return cameras, None, info

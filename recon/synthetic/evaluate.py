@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from common.atomic import atomic_write_json
 from recon.evaluate import depth_abs_rel, query_points, track_metrics
 from recon.synthetic.clip import SyntheticClip, make_clip
 from recon.types import Depth, Tracks
-from common.atomic import atomic_write_json
 
 
 def synthetic_track_errors(clip: SyntheticClip, tracks: Tracks) -> dict[str, float]:
