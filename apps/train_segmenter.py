@@ -33,12 +33,12 @@ from common.config import add_config_arguments, load_config, save_config, to_dic
 from segmentation.masks import save_classifier
 from segmentation.synthdata import available_sources
 from segmentation.training import (
-    TrainConfig,
+    SegmenterTrainConfig,
     build_cache,
     evaluate,
     load_windows,
     pixel_validation,
-    train,
+    train_segmenter,
 )
 
 
@@ -52,7 +52,7 @@ def main() -> None:
         help="recompute the validation figures of the existing weights in `out` (no training)",
     )
     args = parser.parse_args()
-    cfg = load_config(TrainConfig, args.config, args.overrides)
+    cfg = load_config(SegmenterTrainConfig, args.config, args.overrides)
     progress = not args.quiet
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -64,7 +64,7 @@ def main() -> None:
     val_paths = build_cache(cfg, "val", progress=progress)
     gen_children = resource.getrusage(resource.RUSAGE_CHILDREN)
     train_windows, val_windows = load_windows(train_paths), load_windows(val_paths)
-    model, history = train(cfg, train_windows, val_windows, progress=progress)
+    model, history = train_segmenter(cfg, train_windows, val_windows, progress=progress)
     final, pixels = validation_figures(model, cfg, val_windows, progress)
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
     sources = {}
@@ -97,7 +97,7 @@ def main() -> None:
     print_figures(final, pixels)
 
 
-def validation_figures(model, cfg: TrainConfig, val_windows: list, progress: bool) -> tuple[dict, dict]:
+def validation_figures(model, cfg: SegmenterTrainConfig, val_windows: list, progress: bool) -> tuple[dict, dict]:
     """The track figures on the validation windows and the pixel figures on the validation clips."""
     return evaluate(model, val_windows, cfg.threshold), pixel_validation(model, cfg, progress=progress)
 
@@ -107,7 +107,7 @@ def print_figures(final: dict, pixels: dict) -> None:
     print(f"validation pixels: coarse {pixels['coarse']} refined {pixels.get('refined')}")
 
 
-def validate_only(cfg: TrainConfig, out: Path, progress: bool) -> None:
+def validate_only(cfg: SegmenterTrainConfig, out: Path, progress: bool) -> None:
     """Recompute the validation figures of the weights in ``out`` and rewrite them."""
     from common.atomic import read_json
     from segmentation.masks import load_classifier

@@ -23,7 +23,7 @@ import time
 import _bootstrap  # noqa: F401
 
 from stillsplat.viewer.app import IMAGE_MODES, Viewer, available_image_modes
-from stillsplat.viewer.load import ViewerConfig, ViewerInputError, load_scene
+from stillsplat.viewer.load import ViewerConfig, ViewerInputError, load_viewer_scene
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         config.host, config.port = "127.0.0.1", browser.free_port()
     t0 = time.monotonic()
     try:
-        scene = load_scene(args.path, config)
+        scene = load_viewer_scene(args.path, config)
     except ViewerInputError as e:
         raise SystemExit(f"error: {e}") from None
 

@@ -78,9 +78,9 @@ def _round(x: Any) -> Any:
     return x
 
 
-def run_sequence(root: str, name: str, args: argparse.Namespace) -> dict[str, Any]:
+def run_camera_sequence(root: str, name: str, args: argparse.Namespace) -> dict[str, Any]:
     """Cameras for one DAVIS sequence; the summary row of results.json."""
-    from recon.io import load_scene
+    from recon.scene_io import load_scene
     from recon.sfm import CameraConfig, estimate_cameras
 
     scene = load_scene(root, sequence=name, max_frames=args.max_frames, width=args.width)
@@ -251,7 +251,7 @@ def run_timing(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def write_report(results: dict[str, Any], out: Path) -> None:
+def write_camera_report(results: dict[str, Any], out: Path) -> None:
     lines = ["# Camera benchmark", ""]
     s = results.get("settings", {})
     lines.append(
@@ -321,7 +321,7 @@ def run(args: argparse.Namespace) -> None:
 
     def save() -> None:
         atomic_write_json(out / "results.json", _round(results))
-        write_report(results, out)
+        write_camera_report(results, out)
 
     if args.davis_root:
         seq_dir = Path(args.davis_root) / "JPEGImages" / "480p"
@@ -336,7 +336,7 @@ def run(args: argparse.Namespace) -> None:
             if not args.quiet:
                 print(f"[cameras] {name} ...", flush=True)
             try:
-                results["sequences"][name] = run_sequence(args.davis_root, name, args)
+                results["sequences"][name] = run_camera_sequence(args.davis_root, name, args)
             except Exception as e:  # a crash on one sequence is a result too; keep going
                 results["sequences"][name] = {
                     "error": f"{type(e).__name__}: {e}",

@@ -144,7 +144,7 @@ def _fmt(m: dict[str, float]) -> str:
     return " | ".join(f"{m[k]:.1f}" for k in METRICS)
 
 
-def write_report(path: Path, results: dict[str, Any]) -> None:
+def write_mask_report(path: Path, results: dict[str, Any]) -> None:
     lines = [
         "# Dynamic-mask benchmark",
         "",
@@ -171,7 +171,7 @@ def write_report(path: Path, results: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> None:
-    from recon.io import load_scene
+    from recon.scene_io import load_scene
 
     if not args.davis_root:
         raise SystemExit("masks benchmark: pass --davis-root ROOT or set DAVIS_ROOT")
@@ -249,6 +249,6 @@ def run(args: argparse.Namespace) -> None:
         + ("recon.depth.estimate_depth" if any(v["depth"] for v in seqs.values()) else "not available (features without depth)")
     )
     atomic_write_json(out / "results.json", results)
-    write_report(out / "report.md", results)
+    write_mask_report(out / "report.md", results)
     m = results["mean"]
     print(f"{'MEAN':16s} refined {_fmt(m['refined'])}  coarse {_fmt(m['coarse'])}  baseline {_fmt(m['baseline'])}")

@@ -28,7 +28,7 @@ from segmentation.synthdata import SynthDataConfig, TrainingWindow, make_trainin
 
 
 @dataclass
-class TrainConfig:
+class SegmenterTrainConfig:
     seed: int = 0  # training clips use seeds seed .. seed + train_clips - 1; also the init / batch seed
     val_seed: int = 1_000_000  # validation clips use seeds val_seed ..
     train_clips: int = 800
@@ -56,7 +56,7 @@ class TrainConfig:
 # ----------------------------------------------------------------------------- cache
 
 
-def _cache_key(cfg: TrainConfig) -> str:
+def _cache_key(cfg: SegmenterTrainConfig) -> str:
     """Folder name that changes whenever the data or feature settings change."""
     import hashlib
 
@@ -116,7 +116,7 @@ def _worker_make(job: tuple[int, SynthDataConfig, FeatureConfig, str]) -> str:
     return path
 
 
-def build_cache(cfg: TrainConfig, split: str, *, progress: bool = True) -> list[Path]:
+def build_cache(cfg: SegmenterTrainConfig, split: str, *, progress: bool = True) -> list[Path]:
     """Generate (or reuse) the windows of a split ('train' or 'val'); returns their files in seed order."""
     base = cfg.seed if split == "train" else cfg.val_seed
     count = cfg.train_clips if split == "train" else cfg.val_clips
@@ -234,15 +234,15 @@ def evaluate(model: TrajectoryClassifier, windows: list[TrainingWindow], thresho
 # ----------------------------------------------------------------------------- loop
 
 
-def _lr_at(step: int, cfg: TrainConfig) -> float:
+def _lr_at(step: int, cfg: SegmenterTrainConfig) -> float:
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
     t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + np.cos(np.pi * min(t, 1.0)))
 
 
-def train(
-    cfg: TrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], *, progress: bool = True
+def train_segmenter(
+    cfg: SegmenterTrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], *, progress: bool = True
 ) -> tuple[TrajectoryClassifier, dict[str, Any]]:
     """Train from scratch; returns the model and a history with the validation curve."""
     threads = torch.get_num_threads()
@@ -254,7 +254,7 @@ def train(
 
 
 def _train(
-    cfg: TrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], progress: bool
+    cfg: SegmenterTrainConfig, train_windows: list[TrainingWindow], val_windows: list[TrainingWindow], progress: bool
 ) -> tuple[TrajectoryClassifier, dict[str, Any]]:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 1])
@@ -317,7 +317,7 @@ def cpu_count() -> int:
 
 @torch.no_grad()
 def pixel_validation(
-    model: TrajectoryClassifier, cfg: TrainConfig, clips: int = 20, *, refine: bool = True, progress: bool = True
+    model: TrajectoryClassifier, cfg: SegmenterTrainConfig, clips: int = 20, *, refine: bool = True, progress: bool = True
 ) -> dict[str, Any]:
     """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips,
     made as the pipeline makes them (segmentation.masks.segment_video: the same splat, threshold,

@@ -1,7 +1,7 @@
 """Rasterizer speed and memory: ``python apps/benchmark.py raster --out DIR [--configs 50k@427x240,...]``.
 
 Each configuration runs in a fresh subprocess (so its peak RSS is its own), renders the benchmark
-scene (``splatting.rasterize.bench_scene``) and times forward and forward+backward (L1 loss against
+scene (``splatting.rasterizer.bench_scene``) and times forward and forward+backward (L1 loss against
 a random target, gradients to every Gaussian parameter): medians over ``--repeats`` runs after a
 warm-up, CPU seconds = process time of all threads. The same run times the dense reference
 rasterizer on a small scene and reports the speed ratio.
@@ -56,7 +56,7 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 def run_one(n: int, width: int, height: int, repeats: int, renderer: str = "fast") -> dict:
     """Time one configuration in this process."""
-    from splatting.rasterize import bench_scene, count_pairs, rasterize
+    from splatting.rasterizer import bench_scene, count_pairs, rasterize
     from splatting.reference import rasterize_dense
 
     scene = bench_scene(n, width, height)

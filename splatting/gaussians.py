@@ -1,6 +1,6 @@
 """Gaussians as a plain dict of raw parameters; activations happen here and nowhere else.
 
-Raw parameters (``Params``, all tensors on one device and dtype):
+Raw parameters (``Gaussians``, all tensors on one device and dtype):
 
     means       [N, 3]      world positions
     scales      [N, 3]      log of the per-axis standard deviations
@@ -28,7 +28,7 @@ from torch import Tensor
 
 from common.atomic import atomic_path
 
-Params = dict[str, Tensor]
+Gaussians = dict[str, Tensor]
 
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN", "staticness")
 
@@ -56,7 +56,7 @@ def num_sh_bases(degree: int) -> int:
     return (degree + 1) ** 2
 
 
-def sh_degree_of(params: Params) -> int:
+def sh_degree_of(params: Gaussians) -> int:
     k = 1 + params["shN"].shape[1]
     degree = int(round(math.sqrt(k))) - 1
     if num_sh_bases(degree) != k:
@@ -126,7 +126,7 @@ class Activated:
     staticness: Tensor  # [N] in (0, 1)
 
 
-def activate(params: Params) -> Activated:
+def activate(params: Gaussians) -> Activated:
     return Activated(
         means=params["means"],
         quats=torch.nn.functional.normalize(params["quats"], dim=-1),
@@ -136,7 +136,7 @@ def activate(params: Params) -> Activated:
     )
 
 
-def colors_from_sh(params: Params, cam_center: Tensor, degree: int | None = None) -> Tensor:
+def colors_from_sh(params: Gaussians, cam_center: Tensor, degree: int | None = None) -> Tensor:
     """View-dependent colours [N, 3] for a camera centred at ``cam_center`` [3] (world)."""
     max_degree = sh_degree_of(params)
     degree = max_degree if degree is None else min(degree, max_degree)
@@ -162,7 +162,7 @@ def new_params(
     staticness: float | Tensor = 1.0 - 1e-3,
     sh_degree: int = 0,
     log_scales: bool = False,
-) -> Params:
+) -> Gaussians:
     """Raw parameters from activated values. means [N,3], rgb [N,3] in [0,1], scales [N,3] > 0
     (or already their logs, with ``log_scales``)."""
     n = means.shape[0]
@@ -182,7 +182,7 @@ def new_params(
     }
 
 
-def check_params(params: Params) -> int:
+def check_params(params: Gaussians) -> int:
     """Validate shapes of a parameter dict; returns N."""
     missing = [k for k in PARAM_NAMES if k not in params]
     if missing:
@@ -227,7 +227,7 @@ def _ply_names(num_rest: int) -> list[str]:
     return names
 
 
-def save_ply(params: Params, path: str | Path) -> None:
+def save_ply(params: Gaussians, path: str | Path) -> None:
     """Write ``params`` as an INRIA 3DGS binary PLY with an extra ``staticness`` (logit) property."""
     from plyfile import PlyData, PlyElement
 
@@ -255,7 +255,7 @@ def save_ply(params: Params, path: str | Path) -> None:
         PlyData([PlyElement.describe(vertex, "vertex")], text=False).write(str(tmp))
 
 
-def load_ply(path: str | Path, device: str | torch.device = "cpu") -> Params:
+def load_ply(path: str | Path, device: str | torch.device = "cpu") -> Gaussians:
     """Read an INRIA-layout PLY (``staticness`` optional: absent means fully static)."""
     from plyfile import PlyData
 

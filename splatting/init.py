@@ -9,7 +9,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from recon.projection import backproject, project
-from splatting.gaussians import Params, new_params
+from splatting.gaussians import Gaussians, new_params
 
 
 @dataclass
@@ -54,7 +54,7 @@ def init_from_depth(
     *,
     seed: int = 0,
     extra_points: tuple[np.ndarray, np.ndarray] | None = None,  # (xyz [P, 3], rgb [P, 3] uint8)
-) -> Params:
+) -> Gaussians:
     """Gaussians at back-projected static pixels (and optional sparse points), colours from the frames,
     isotropic scales from nearest-neighbour spacing. Returns float32 raw parameters on the CPU."""
     cfg = cfg or InitConfig()

@@ -1,7 +1,7 @@
 """A dense, obviously correct Gaussian rasterizer: every pixel against every Gaussian.
 
 Memory is O(H * W * N): for tests and for timing comparisons on small scenes only. It shares no
-code with ``splatting.rasterize`` (projection included) so that each checks the other.
+code with ``splatting.rasterizer`` (projection included) so that each checks the other.
 """
 
 from __future__ import annotations

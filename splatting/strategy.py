@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from splatting.gaussians import Params, logit, quat_to_rotmat
+from splatting.gaussians import Gaussians, logit, quat_to_rotmat
 
 
 @dataclass
@@ -50,7 +50,7 @@ def accumulate(
 
 
 def _edit(
-    params: Params,
+    params: Gaussians,
     optimizers: dict[str, torch.optim.Optimizer],
     fn: Callable[[str, Tensor], Tensor],
     moment_fn: Callable[[str, Tensor], Tensor],
@@ -72,7 +72,7 @@ def _edit(
         params[name] = new
 
 
-def duplicate(params: Params, optimizers: dict, mask: Tensor) -> None:
+def duplicate(params: Gaussians, optimizers: dict, mask: Tensor) -> None:
     """Append copies of the Gaussians in ``mask`` [N] (fresh optimizer moments)."""
     idx = mask.nonzero().squeeze(1)
     _edit(
@@ -84,7 +84,7 @@ def duplicate(params: Params, optimizers: dict, mask: Tensor) -> None:
 
 
 def split(
-    params: Params, optimizers: dict, mask: Tensor, generator: torch.Generator | None = None
+    params: Gaussians, optimizers: dict, mask: Tensor, generator: torch.Generator | None = None
 ) -> None:
     """Replace each Gaussian in ``mask`` by two samples from it with scales divided by 1.6."""
     idx = mask.nonzero().squeeze(1)
@@ -109,13 +109,13 @@ def split(
     _edit(params, optimizers, new_param, new_moment)
 
 
-def remove(params: Params, optimizers: dict, mask: Tensor) -> None:
+def remove(params: Gaussians, optimizers: dict, mask: Tensor) -> None:
     """Delete the Gaussians in ``mask`` [N]."""
     keep = (~mask).nonzero().squeeze(1)
     _edit(params, optimizers, lambda _n, p: p[keep], lambda _n, m: m[keep])
 
 
-def reset_opacity(params: Params, optimizers: dict, value: float) -> None:
+def reset_opacity(params: Gaussians, optimizers: dict, value: float) -> None:
     """Clamp opacities to at most ``value`` and clear their optimizer moments."""
     cap = float(logit(torch.tensor(value)))
 
@@ -130,7 +130,7 @@ def reset_opacity(params: Params, optimizers: dict, value: float) -> None:
 
 @torch.no_grad()
 def refine(
-    params: Params,
+    params: Gaussians,
     optimizers: dict,
     state: dict[str, Tensor],
     cfg: DensifyConfig,

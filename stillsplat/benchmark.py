@@ -57,7 +57,7 @@ def _masks(folder: Path) -> np.ndarray:
     )
 
 
-def run_sequence(
+def run_recon_sequence(
     spec: SceneSpec, out: Path, preset: str, overrides: list[str], quiet: bool = True
 ) -> dict:
     """Three trainings of one scene and their comparison; returns the sequence's results."""
@@ -199,7 +199,7 @@ def run_benchmark(
             include_dashboard=False,
             log_to_driver=False,
         )
-        remote = ray.remote(num_cpus=1)(run_sequence)
+        remote = ray.remote(num_cpus=1)(run_recon_sequence)
         env = {"PYTHONPATH": str(ROOT)}
         refs = {
             s.name: remote.options(runtime_env={"env_vars": env}).remote(
@@ -219,7 +219,7 @@ def run_benchmark(
             jobs, mp_context=mp.get_context("spawn"), initializer=_one_thread
         ) as pool:
             futures = {
-                s.name: pool.submit(run_sequence, s, out / "runs" / s.name, config, overrides, quiet)
+                s.name: pool.submit(run_recon_sequence, s, out / "runs" / s.name, config, overrides, quiet)
                 for s in specs
             }
             for name, fut in futures.items():
@@ -227,7 +227,7 @@ def run_benchmark(
                 _print_sequence(name, per_seq[name])
     else:
         for s in specs:
-            per_seq[s.name] = run_sequence(s, out / "runs" / s.name, config, overrides, quiet)
+            per_seq[s.name] = run_recon_sequence(s, out / "runs" / s.name, config, overrides, quiet)
             _print_sequence(s.name, per_seq[s.name])
     results = {
         "mean": mean_results(per_seq),
@@ -246,7 +246,7 @@ def run_benchmark(
 
 
 def _one_thread() -> None:
-    """Worker initializer of the local process pool (read by run_sequence)."""
+    """Worker initializer of the local process pool (read by run_recon_sequence)."""
     os.environ["STILLSPLAT_THREADS"] = "1"
 
 
@@ -274,7 +274,7 @@ def _preset_summary(preset: str, overrides: list[str]) -> dict:
     }
 
 
-def write_reports(results: dict, out: Path, split: str) -> None:
+def write_recon_reports(results: dict, out: Path, split: str) -> None:
     m = results["mean"]
     paper = PAPER["das3r" if split == "das3r" else "all"]
     settings = _preset_summary(results["preset"], results["overrides"])
@@ -447,7 +447,7 @@ def run(args: argparse.Namespace) -> None:
         quiet=not args.verbose,
         jobs=args.jobs,
     )
-    write_reports(
+    write_recon_reports(
         results, args.out, "das3r" if (args.split == "das3r" and not args.sequences) else "all"
     )
     m = results["mean"]

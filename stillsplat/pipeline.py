@@ -38,8 +38,8 @@ from common.atomic import (
 from common.config import save_config, to_dict
 from common.threads import warm_up as warm_up_threads
 from recon.depth import DepthConfig, estimate_depth
-from recon.io import SceneConfig, load_scene
 from recon.morphology import dilate_masks
+from recon.scene_io import SceneConfig, load_scene
 from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
@@ -48,7 +48,7 @@ from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
 from splatting.losses import psnr, ssim
-from splatting.train import TrainConfig, TrainViews, render_views, train
+from splatting.trainer import TrainConfig, TrainViews, render_views, train
 from stillsplat.stages import StageRunner, fingerprint
 
 MaskMode = Literal["pred", "gt", "none"]

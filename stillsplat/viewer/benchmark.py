@@ -27,7 +27,7 @@ from common.atomic import atomic_write_json, atomic_write_text
 from splatting.gaussians import save_ply
 from stillsplat.viewer import browser
 from stillsplat.viewer.app import Viewer
-from stillsplat.viewer.load import ViewerConfig, load_scene
+from stillsplat.viewer.load import ViewerConfig, load_viewer_scene
 from stillsplat.viewer.synthetic import synthetic_scene
 
 
@@ -75,7 +75,7 @@ FPS_JS = """(ms) => new Promise((resolve) => {
 def measure(ply: Path, timeout_s: float, use_browser: bool) -> dict[str, Any]:
     config = ViewerConfig(port=browser.free_port(), verbose=False)
     w0, c0 = time.monotonic(), time.process_time()
-    scene = load_scene(ply, config)
+    scene = load_viewer_scene(ply, config)
     row: dict[str, Any] = {"load_cpu_s": time.process_time() - c0, "shown": len(scene.splats)}
     c1 = time.process_time()
     viewer = Viewer(scene, config)

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from common.atomic import read_json
 from recon.types import Cameras
-from splatting.gaussians import Params, covariances, load_ply
+from splatting.gaussians import Gaussians, covariances, load_ply
 
 DYNAMIC_BELOW = 0.5  # a Gaussian is judged dynamic when sigmoid(staticness) < this
 MIN_OPACITY = 1.0 / 255.0  # fainter Gaussians round to zero in the viewer's 8-bit opacity
@@ -106,7 +106,7 @@ def _finite_rows(a: np.ndarray) -> np.ndarray:
 
 
 def splats_from_params(
-    params: Params,
+    params: Gaussians,
     *,
     max_splats: int,
     seed: int = 0,
@@ -277,7 +277,7 @@ def _ply_has_staticness(path: Path) -> bool:
     return False
 
 
-def _load_gaussians(path: Path) -> tuple[Params, bool]:
+def _load_gaussians(path: Path) -> tuple[Gaussians, bool]:
     try:
         params = load_ply(path)
     except (OSError, ValueError, KeyError) as e:
@@ -320,7 +320,7 @@ def _load_thumbnails(
     return out
 
 
-def load_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerScene:
+def load_viewer_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerScene:
     """Read an output folder of ``reconstruct.py`` (or a bare INRIA 3DGS ``.ply``) for viewing."""
     config = config or ViewerConfig()
     path = Path(path)
@@ -475,7 +475,7 @@ __all__ = [
     "ViewerScene",
     "camera_pose",
     "display_scale_for",
-    "load_scene",
+    "load_viewer_scene",
     "look_distance",
     "read_points3d_txt",
     "scene_extent",

@@ -13,7 +13,7 @@ import torch
 from splatting.gaussians import new_params, save_ply
 from stillsplat.viewer import browser
 from stillsplat.viewer.app import Viewer
-from stillsplat.viewer.load import ViewerConfig, camera_pose, load_scene
+from stillsplat.viewer.load import ViewerConfig, camera_pose, load_viewer_scene
 
 APP = Path(__file__).resolve().parents[2] / "apps" / "view.py"
 BROWSER_MISSING = browser.unavailable_reason()
@@ -94,7 +94,7 @@ def frustum_pixel(viewer: Viewer, client, i: int) -> tuple[float, float]:
 @pytest.mark.browser
 @needs_browser
 def test_viewer_in_headless_chromium(browser_out):
-    scene = load_scene(browser_out, ViewerConfig(verbose=False))
+    scene = load_viewer_scene(browser_out, ViewerConfig(verbose=False))
     with (
         Viewer(scene, ViewerConfig(port=browser.free_port(), verbose=False)) as viewer,
         browser.headless_page(viewer.url, width=1000, height=700, timeout_s=90) as page,

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from recon.io import SceneConfig, SceneError, load_scene
+from recon.scene_io import SceneConfig, SceneError, load_scene
 
 
 def _frames(n=4, h=48, w=64, seed=0):
@@ -221,7 +221,7 @@ def test_gray_rgba_16bit_converted_float_refused(tmp_path):
     e.mkdir()
     for i in range(2):
         cv2.imwrite(str(e / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
-    from recon import io as rio
+    from recon import scene_io as rio
 
     with pytest.raises(SceneError, match="float32 pixels are not supported"):
         rio._to_rgb8(np.zeros((8, 8, 3), np.float32), "x.exr", {})

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from segmentation import benchmark
-from segmentation.benchmark import overlay, upsample_masks, write_report
+from segmentation.benchmark import overlay, upsample_masks, write_mask_report
 
 DAVIS = Path(os.environ.get("DAVIS_ROOT", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"))
 
@@ -35,7 +35,7 @@ def test_report_table(tmp_path):
         "geometry_note": "test",
         "overlays": ["overlays/a_00000.jpg"],
     }
-    write_report(tmp_path / "report.md", res)
+    write_mask_report(tmp_path / "report.md", res)
     text = (tmp_path / "report.md").read_text()
     assert "| a | 5 | 90.0 | 50.0 | 60.0 | 70.0 |" in text and "**mean**" in text and "a_00000.jpg" in text
 

@@ -3,7 +3,14 @@ import torch
 
 from segmentation.network import NetworkConfig
 from segmentation.synthdata import TrainingWindow
-from segmentation.training import TrainConfig, _lr_at, collate, evaluate, loss_fn, train
+from segmentation.training import (
+    SegmenterTrainConfig,
+    _lr_at,
+    collate,
+    evaluate,
+    loss_fn,
+    train_segmenter,
+)
 
 
 def _toy_windows(n=6, k=60, t=6, c=32, seed=0):
@@ -29,21 +36,21 @@ def test_collate_pads_and_samples():
 
 def test_short_training_learns_a_readable_label():
     wins = _toy_windows()
-    cfg = TrainConfig(steps=60, batch_windows=2, max_tracks=40, warmup=5, eval_every=60, lr=3e-3,
+    cfg = SegmenterTrainConfig(steps=60, batch_windows=2, max_tracks=40, warmup=5, eval_every=60, lr=3e-3,
                       network=NetworkConfig(dim=32, clusters=4, sem_dim=16))
-    model, hist = train(cfg, wins[:4], wins[4:], progress=False)
+    model, hist = train_segmenter(cfg, wins[:4], wins[4:], progress=False)
     ev = evaluate(model, wins[4:], threshold=0.5)
     assert ev["ap"] > 0.9 and ev["iou"] > 0.6, ev
     assert hist["val"][-1]["step"] == 60
     # deterministic for a given seed
-    model2, _ = train(cfg, wins[:4], wins[4:], progress=False)
+    model2, _ = train_segmenter(cfg, wins[:4], wins[4:], progress=False)
     b = collate(wins[4:], 10**6, None, augment=False)
     with torch.no_grad():
         assert torch.allclose(model(b["traj"], b["visible"], b["sem"], b["mask"]), model2(b["traj"], b["visible"], b["sem"], b["mask"]))
 
 
 def test_schedule_and_loss_mask():
-    cfg = TrainConfig(steps=100, warmup=10, lr=1.0, min_lr=0.0)
+    cfg = SegmenterTrainConfig(steps=100, warmup=10, lr=1.0, min_lr=0.0)
     assert _lr_at(0, cfg) == 0.1 and _lr_at(9, cfg) == 1.0 and abs(_lr_at(100, cfg)) < 1e-9
     batch = {"label": torch.tensor([[1.0, 0.0]]), "mask": torch.tensor([[True, False]])}
     logits = torch.tensor([[10.0, 10.0]])  # the padded (wrong) entry must not count

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
-from stillsplat.benchmark import SceneSpec, run_benchmark, write_reports
+from stillsplat.benchmark import SceneSpec, run_benchmark, write_recon_reports
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -21,7 +21,6 @@ TINY = [
     "splat.train.sh_degree=0",
     "splat.train.densify.start=5",
     "splat.train.densify.every=5",
-    "segmentation.progress=false",
 ]
 
 
@@ -50,7 +49,7 @@ def test_recon_benchmark_locally_writes_results_and_reports(tmp_path):
     out = tmp_path / "bench"
     results = run_benchmark(two_scenes(tmp_path), out, str(REPO / "configs" / "fast.yaml"), TINY)
     check_results(results, out)
-    write_reports(results, out, "all")
+    write_recon_reports(results, out, "all")
     md = (out / "report.md").read_text()
     assert "synthetic0" in md and "28.90" in md  # the paper's all-sequence figure beside ours
     html = (out / "report.html").read_text()
@@ -70,7 +69,7 @@ def test_recon_benchmark_gives_its_runs_absolute_paths(tmp_path, monkeypatch):
         figures = {"psnr": 30.0, "ssim": 0.9}
         return {"pred_vs_gt": figures, "none_vs_gt": figures, "static_psnr": {m: 30.0 for m in bench.RUNS}, "timing": {}}
 
-    monkeypatch.setattr(bench, "run_sequence", fake_run)
+    monkeypatch.setattr(bench, "run_recon_sequence", fake_run)
     (tmp_path / "configs").mkdir()
     (tmp_path / "configs" / "p.yaml").write_text("{}\n")
     monkeypatch.chdir(tmp_path)

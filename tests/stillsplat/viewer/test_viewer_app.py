@@ -12,14 +12,14 @@ from stillsplat.viewer.app import (
     summary_markdown,
 )
 from stillsplat.viewer.browser import free_port
-from stillsplat.viewer.load import ViewerConfig, camera_pose, load_scene
+from stillsplat.viewer.load import ViewerConfig, camera_pose, load_viewer_scene
 
 QUIET = ViewerConfig(verbose=False)
 
 
 @pytest.fixture
 def scene(synthetic_out):
-    return load_scene(synthetic_out, QUIET)
+    return load_viewer_scene(synthetic_out, QUIET)
 
 
 @pytest.fixture
@@ -60,7 +60,7 @@ def test_metric_rows_flatten_and_summarise():
 
 
 def test_summary_names_counts_and_level_of_detail(synthetic_out):
-    text = summary_markdown(load_scene(synthetic_out, ViewerConfig(max_splats=1000, verbose=False)))
+    text = summary_markdown(load_viewer_scene(synthetic_out, ViewerConfig(max_splats=1000, verbose=False)))
     assert "**synthetic**" in text
     assert "| Gaussians in file | 3,000 |" in text and "| shown | 1,000 |" in text
     assert "| cameras | 4 (192x144) |" in text
@@ -112,7 +112,7 @@ def test_initial_view_is_behind_the_first_camera(viewer, scene):
 
 
 def test_max_frustums_draws_every_kth_camera(synthetic_out):
-    scene = load_scene(synthetic_out, QUIET)
+    scene = load_viewer_scene(synthetic_out, QUIET)
     with Viewer(scene, ViewerConfig(port=free_port(), max_frustums=2, verbose=False)) as v:
         assert sorted(v._frustums) == [0, 2]
 
@@ -120,7 +120,7 @@ def test_max_frustums_draws_every_kth_camera(synthetic_out):
 def test_viewer_of_a_bare_ply_without_dynamic_gaussians(tmp_path):
     p = new_params(torch.randn(300, 3), torch.rand(300, 3), torch.full((300, 3), 0.05))
     save_ply(p, tmp_path / "g.ply")
-    scene = load_scene(tmp_path / "g.ply", QUIET)
+    scene = load_viewer_scene(tmp_path / "g.ply", QUIET)
     with Viewer(scene, ViewerConfig(port=free_port(), verbose=False)) as v:
         assert v.dynamic_splats is None and v.show_dynamic.disabled
         assert v._frustums == {} and v.points is None
@@ -130,7 +130,7 @@ def test_viewer_of_a_bare_ply_without_dynamic_gaussians(tmp_path):
 def test_quiet_viewer_prints_no_banner(tmp_path, capsys):
     p = new_params(torch.randn(50, 3), torch.rand(50, 3), torch.full((50, 3), 0.05))
     save_ply(p, tmp_path / "g.ply")
-    scene = load_scene(tmp_path / "g.ply", QUIET)
+    scene = load_viewer_scene(tmp_path / "g.ply", QUIET)
     capsys.readouterr()
     with Viewer(scene, ViewerConfig(port=free_port(), verbose=False)):
         pass

@@ -12,7 +12,7 @@ from stillsplat.viewer.load import (
     ViewerConfig,
     ViewerInputError,
     display_scale_for,
-    load_scene,
+    load_viewer_scene,
     read_points3d_txt,
     scene_extent,
     splats_from_params,
@@ -24,7 +24,7 @@ QUIET = ViewerConfig(verbose=False)
 
 
 def test_load_synthetic_out_reads_every_part(synthetic_out):
-    scene = load_scene(synthetic_out, QUIET)
+    scene = load_viewer_scene(synthetic_out, QUIET)
     assert scene.name == "synthetic"  # from metrics.json
     s = scene.splats
     assert len(s) == s.num_in_file == 3000 and not s.subsampled
@@ -45,7 +45,7 @@ def test_load_synthetic_out_reads_every_part(synthetic_out):
 
 
 def test_thumbnails_are_downscaled_to_thumb_width(synthetic_out):
-    scene = load_scene(synthetic_out, ViewerConfig(thumb_width=96, verbose=False))
+    scene = load_viewer_scene(synthetic_out, ViewerConfig(thumb_width=96, verbose=False))
     assert scene.thumbnails["frame"][1].shape == (72, 96, 3)
     assert scene.thumbnails["mask_coarse"][1].shape == (72, 96)
 
@@ -92,7 +92,7 @@ def test_tiny_scene_is_scaled_and_sizes_fit_float16(tmp_path):
     # a scene 1e-3 units across with Gaussians of 1e-9: float16 variances underflow even when scaled up
     p = new_params(torch.randn(500, 3) * 1e-3, torch.rand(500, 3), torch.full((500, 3), 1e-9))
     save_ply(p, tmp_path / "tiny.ply")
-    scene = load_scene(tmp_path / "tiny.ply", QUIET)
+    scene = load_viewer_scene(tmp_path / "tiny.ply", QUIET)
     assert scene.display_scale == 1e4
     assert 1.0 <= scene.radius <= 100.0
     assert scene.splats.num_clamped == 500
@@ -126,7 +126,7 @@ def test_bare_ply_with_and_without_staticness(tmp_path):
 
     p = new_params(torch.randn(200, 3), torch.rand(200, 3), torch.full((200, 3), 0.05), staticness=0.1)
     save_ply(p, tmp_path / "with.ply")
-    scene = load_scene(tmp_path / "with.ply", QUIET)
+    scene = load_viewer_scene(tmp_path / "with.ply", QUIET)
     assert scene.name == "with" and scene.cameras is None and scene.points is None
     assert scene.splats.has_staticness and scene.splats.dynamic.all()
     assert np.allclose(scene.up, [0, -1, 0])
@@ -137,7 +137,7 @@ def test_bare_ply_with_and_without_staticness(tmp_path):
     for n in names:
         stripped[n] = v.data[n]
     PlyData([PlyElement.describe(stripped, "vertex")]).write(str(tmp_path / "without.ply"))
-    scene = load_scene(tmp_path / "without.ply", QUIET)
+    scene = load_viewer_scene(tmp_path / "without.ply", QUIET)
     assert not scene.splats.has_staticness and not scene.splats.dynamic.any()
     assert any("no staticness" in n for n in scene.notes)
 
@@ -148,30 +148,30 @@ def test_optional_parts_may_be_absent(out_copy):
     for name in ("frames", "masks", "colmap"):
         shutil.rmtree(out_copy / name)
     (out_copy / "metrics.json").unlink()
-    scene = load_scene(out_copy, QUIET)
+    scene = load_viewer_scene(out_copy, QUIET)
     assert set(scene.thumbnails) == {"render", "mask_coarse"}
     assert scene.points is None and scene.metrics is None and scene.name == "out"
     assert any("points3D" in n for n in scene.notes)
 
     (out_copy / "cameras.json").unlink()
-    scene = load_scene(out_copy, QUIET)
+    scene = load_viewer_scene(out_copy, QUIET)
     assert scene.cameras is None and scene.thumbnails == {}
     assert any("renders/ is not shown" in n for n in scene.notes)
 
 
 def test_scene_name_is_the_last_part_of_the_recorded_scene(out_copy):
     (out_copy / "metrics.json").write_text(json.dumps({"scene": "data/JPEGImages/480p/dog/", "frames": 4}))
-    assert load_scene(out_copy, QUIET).name == "dog"
+    assert load_viewer_scene(out_copy, QUIET).name == "dog"
 
 
 def test_partial_frames_are_matched_by_index(out_copy):
     (out_copy / "masks" / "00002.png").unlink()
-    scene = load_scene(out_copy, QUIET)
+    scene = load_viewer_scene(out_copy, QUIET)
     masks = scene.thumbnails["mask"]
     assert masks[2] is None and all(m is not None for i, m in enumerate(masks) if i != 2)
     assert any("masks/ has 3 of 4 frames" in n for n in scene.notes)
     (out_copy / "renders" / "00000.png").rename(out_copy / "renders" / "00009.png")
-    scene = load_scene(out_copy, QUIET)
+    scene = load_viewer_scene(out_copy, QUIET)
     assert scene.thumbnails["render"][0] is None
     assert any("renders/ has 1 images beyond the 4 cameras" in n for n in scene.notes)
 
@@ -195,21 +195,21 @@ def test_partial_frames_are_matched_by_index(out_copy):
 def test_malformed_out_names_the_file(out_copy, setup, match):
     setup(out_copy)
     with pytest.raises(ViewerInputError, match=match):
-        load_scene(out_copy, QUIET)
+        load_viewer_scene(out_copy, QUIET)
 
 
 def test_empty_ply_is_an_error(tmp_path):
     save_ply(new_params(torch.zeros(0, 3), torch.zeros(0, 3), torch.ones(0, 3)), tmp_path / "empty.ply")
     with pytest.raises(ViewerInputError, match=r"empty\.ply holds no Gaussians"):
-        load_scene(tmp_path / "empty.ply", QUIET)
+        load_viewer_scene(tmp_path / "empty.ply", QUIET)
 
 
 def test_bad_paths(tmp_path):
     with pytest.raises(ViewerInputError, match="does not exist"):
-        load_scene(tmp_path / "nothing", QUIET)
+        load_viewer_scene(tmp_path / "nothing", QUIET)
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(ViewerInputError, match="neither an output folder nor a .ply"):
-        load_scene(tmp_path / "notes.txt", QUIET)
+        load_viewer_scene(tmp_path / "notes.txt", QUIET)
 
 
 def test_reads_only_inside_out(out_copy, tmp_path):
@@ -217,7 +217,7 @@ def test_reads_only_inside_out(out_copy, tmp_path):
     (out_copy / "masks" / "00000.png").rename(outside)
     (out_copy / "masks" / "00000.png").symlink_to(outside)
     with pytest.raises(ViewerInputError, match="outside"):
-        load_scene(out_copy, QUIET)
+        load_viewer_scene(out_copy, QUIET)
 
 
 def test_read_points3d_txt(tmp_path):

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from splatting.rasterize import RasterSettings, bench_scene, project_gaussians, rasterize
+from splatting.rasterizer import RasterSettings, bench_scene, project_gaussians, rasterize
 from splatting.reference import rasterize_dense
 
 TENSORS = ("means", "quats", "scales", "opacities", "colors", "staticness", "T_cam_world", "K")
@@ -223,7 +223,7 @@ def test_bench_scene_pairs_cover_screen():
 
 def test_tile_test_minimum_over_a_rectangle_matches_dense_sampling():
     # the exact tile test evaluates q only on the two edges that face the ellipse's centre
-    from splatting.rasterize import _min_q_outside
+    from splatting.rasterizer import _min_q_outside
 
     g = torch.Generator().manual_seed(3)
     n = 1000

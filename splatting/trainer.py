@@ -19,9 +19,9 @@ from tqdm import tqdm
 from common.atomic import atomic_path
 from common.threads import warm_up as warm_up_threads
 from splatting import strategy
-from splatting.gaussians import Params, activate, check_params, colors_from_sh, sh_degree_of
+from splatting.gaussians import Gaussians, activate, check_params, colors_from_sh, sh_degree_of
 from splatting.losses import photometric_loss, psnr
-from splatting.rasterize import RasterSettings, RenderOutput, rasterize
+from splatting.rasterizer import RasterSettings, RenderOutput, rasterize
 
 
 @dataclass
@@ -88,7 +88,7 @@ class TrainViews:
 
 @dataclass
 class TrainResult:
-    params: Params
+    params: Gaussians
     T_cam_world: Tensor  # [V, 4, 4] (refined when pose refinement is on)
     curve: list[dict]  # {"step", "loss", "psnr", "gaussians", "wall_s"} every log_every steps
     seconds: float  # wall time of the whole training, across resumes
@@ -127,7 +127,7 @@ def scene_scale(T_cam_world: Tensor, means: Tensor) -> float:
 
 
 def render(
-    params: Params,
+    params: Gaussians,
     T_cam_world: Tensor,
     K: Tensor,
     width: int,
@@ -161,7 +161,7 @@ def render(
 
 @torch.no_grad()
 def render_views(
-    params: Params, T_cam_world: Tensor, K: Tensor, width: int, height: int, **kw
+    params: Gaussians, T_cam_world: Tensor, K: Tensor, width: int, height: int, **kw
 ) -> Tensor:
     """Colour renders [V, H, W, 3] clamped to [0, 1]."""
     return torch.stack(
@@ -173,7 +173,7 @@ def render_views(
 
 
 def _make_optimizers(
-    params: Params, cfg: TrainConfig, scale: float
+    params: Gaussians, cfg: TrainConfig, scale: float
 ) -> dict[str, torch.optim.Optimizer]:
     lrs = {
         "means": cfg.lr_means * scale,
@@ -192,14 +192,14 @@ def _make_optimizers(
 
 
 def train(
-    params: Params,
+    params: Gaussians,
     views: TrainViews,
     cfg: TrainConfig | None = None,
     *,
     checkpoint: str | Path | None = None,
     progress: bool = True,
     desc: str = "splatting",
-    callback: Callable[[int, Params], None] | None = None,
+    callback: Callable[[int, Gaussians], None] | None = None,
 ) -> TrainResult:
     """Optimise ``params`` (raw parameter dict, see splatting.gaussians) against ``views``.
 

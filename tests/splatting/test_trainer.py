@@ -7,7 +7,7 @@ from splatting import strategy
 from splatting.gaussians import new_params
 from splatting.losses import psnr
 from splatting.strategy import DensifyConfig
-from splatting.train import (
+from splatting.trainer import (
     TrainConfig,
     TrainViews,
     render,
