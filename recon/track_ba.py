@@ -108,43 +108,15 @@ def select_tracks(
     return ids
 
 
-def refine_with_tracks(
-    cameras: Cameras,
-    tracks: Tracks,
-    frames: np.ndarray | None = None,  # [N, H, W, 3] uint8, for the points' colours
-    masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic (known masks)
-    cfg: TrackBAConfig | None = None,
-) -> tuple[Cameras, SparsePoints | None, dict[str, Any]]:
-    """Cameras with poses refined on the tracks, their points, and what happened.
-
-    Returns ``(cameras, None, info)`` with the input cameras when the refinement is not accepted
-    (``info["accepted"]`` is False and ``info["reason"]`` says why)."""
+def _track_reconstruction(
+    cameras: Cameras, xy: np.ndarray, vis: np.ndarray, keep: np.ndarray, X: np.ndarray
+):
+    """A pycolmap reconstruction of the cameras (PINHOLE, one per frame) and the tracks ``keep``
+    (positions xy [N, K, 2], visible [N, K]) as points at X [K, 3]; returns it and the point ids."""
     import pycolmap
 
-    cfg = cfg or TrackBAConfig()
     n = len(cameras)
-    if tracks.xy.shape[0] != n:
-        raise ValueError(f"refine_with_tracks: {n} cameras but tracks for {tracks.xy.shape[0]} frames")
-    ids = select_tracks(tracks, masks, cfg)
-    info: dict[str, Any] = {"accepted": False, "tracks": int(len(ids))}
-    if len(ids) < 50:
-        info["reason"] = f"too few tracks visible in {cfg.min_length}+ frames ({len(ids)})"
-        return cameras, None, info
-    vis = tracks.visible[:, ids]
-    xy = np.where(vis[..., None], np.nan_to_num(tracks.xy[:, ids].astype(np.float64)), 0.0)
     K, T = cameras.K, cameras.T_cam_world
-    P = K @ T[:, :3, :]
-    X = _triangulate(xy, vis, P)
-    proj, z = _project(P, X)
-    err = np.linalg.norm(proj - xy, axis=-1)
-    # a point must lie in front of every camera that sees it and roughly explain its track
-    good = ((z > 0) | ~vis).all(0) & (np.where(vis, err, 0.0).max(0) < 50.0 * cfg.loss_scale_px)
-    keep = np.flatnonzero(good)
-    info["triangulated"] = int(len(keep))
-    if len(keep) < 50:
-        info["reason"] = f"too few tracks triangulate in front of the cameras ({len(keep)})"
-        return cameras, None, info
-
     rec = pycolmap.Reconstruction()
     for i in range(n):
         fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
@@ -168,6 +140,13 @@ def refine_with_tracks(
         for i in np.flatnonzero(vis[:, k]):
             track.add_element(i + 1, int(point_idx[i, j]))
         pids.append(rec.add_point3D(X[k], track, np.zeros(3, np.uint8)))
+    return rec, pids
+
+
+def _adjust(rec, pids: list[int], cfg: TrackBAConfig) -> np.ndarray:
+    """Bundle-adjust ``rec`` in place under a Cauchy loss, intrinsics fixed: the points alone
+    first (returned [P, 3]: the best the input poses can do), then poses and points together."""
+    import pycolmap
 
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = False
@@ -178,18 +157,86 @@ def refine_with_tracks(
     ba.ceres.loss_function_scale = float(cfg.loss_scale_px)
     ba.ceres.solver_options.max_num_iterations = int(cfg.max_iterations)
     ba.ceres.solver_options.num_threads = int(cfg.threads) if cfg.threads > 0 else -1
+    with quiet_colmap(False):
+        ba.refine_rig_from_world = False
+        bundle_adjust(rec, ba)
+        X_fit = _points(rec, pids)
+        ba.refine_rig_from_world = True
+        bundle_adjust(rec, ba)
+    return X_fit
+
+
+def _refined_points(
+    X: np.ndarray,  # [P, 3]
+    xy: np.ndarray,  # [N, K, 2] all selected tracks
+    keep: np.ndarray,  # [P] indices into K of the adjusted points
+    vis_k: np.ndarray,  # [N, P]
+    err: np.ndarray,  # [N, P] reprojection errors under the refined poses
+    z: np.ndarray,  # [N, P] depths under the refined poses
+    frames: np.ndarray | None,
+    max_error_px: float,
+) -> SparsePoints:
+    """The refined track points that fit (mean error within ``max_error_px``, in front of every
+    camera that sees them), with their colours and observations."""
+    mean_err = (err * vis_k).sum(0) / np.maximum(vis_k.sum(0), 1)
+    ok = (mean_err <= max_error_px) & ((z > 0) | ~vis_k).all(0)
+    sel = np.flatnonzero(ok)
+    rgb = np.zeros((len(sel), 3), np.uint8)
+    if frames is not None and len(sel):
+        first = vis_k[:, sel].argmax(0)
+        pix = xy[first, keep[sel]]
+        h, w = frames.shape[1:3]
+        u = np.clip(pix[:, 0].astype(int), 0, w - 1)
+        v = np.clip(pix[:, 1].astype(int), 0, h - 1)
+        rgb = frames[first, v, u]
+    of, op = np.nonzero(vis_k[:, sel])
+    obs_xy = xy[of, keep[sel][op]].astype(np.float32)
+    return SparsePoints(X[sel], rgb, mean_err[sel], of, op, obs_xy)
+
+
+def refine_with_tracks(
+    cameras: Cameras,
+    tracks: Tracks,
+    frames: np.ndarray | None = None,  # [N, H, W, 3] uint8, for the points' colours
+    masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic (known masks)
+    cfg: TrackBAConfig | None = None,
+) -> tuple[Cameras, SparsePoints | None, dict[str, Any]]:
+    """Cameras with poses refined on the tracks, their points, and what happened.
+
+    Returns ``(cameras, None, info)`` with the input cameras when the refinement is not accepted
+    (``info["accepted"]`` is False and ``info["reason"]`` says why)."""
+    cfg = cfg or TrackBAConfig()
+    n = len(cameras)
+    if tracks.xy.shape[0] != n:
+        raise ValueError(
+            f"refine_with_tracks: {n} cameras but tracks for {tracks.xy.shape[0]} frames"
+        )
+    ids = select_tracks(tracks, masks, cfg)
+    info: dict[str, Any] = {"accepted": False, "tracks": int(len(ids))}
+    if len(ids) < 50:
+        info["reason"] = f"too few tracks visible in {cfg.min_length}+ frames ({len(ids)})"
+        return cameras, None, info
+    vis = tracks.visible[:, ids]
+    xy = np.where(vis[..., None], np.nan_to_num(tracks.xy[:, ids].astype(np.float64)), 0.0)
+    K, T = cameras.K, cameras.T_cam_world
+    P = K @ T[:, :3, :]
+    X = _triangulate(xy, vis, P)
+    proj, z = _project(P, X)
+    err = np.linalg.norm(proj - xy, axis=-1)
+    # a point must lie in front of every camera that sees it and roughly explain its track
+    good = ((z > 0) | ~vis).all(0) & (np.where(vis, err, 0.0).max(0) < 50.0 * cfg.loss_scale_px)
+    keep = np.flatnonzero(good)
+    info["triangulated"] = int(len(keep))
+    if len(keep) < 50:
+        info["reason"] = f"too few tracks triangulate in front of the cameras ({len(keep)})"
+        return cameras, None, info
+
+    rec, pids = _track_reconstruction(cameras, xy, vis, keep, X)
     try:
-        with quiet_colmap(False):
-            # the points alone first: the SfM poses' best error, to compare the refined ones with
-            ba.refine_rig_from_world = False
-            bundle_adjust(rec, ba)
-            X_fit = _points(rec, pids)
-            ba.refine_rig_from_world = True
-            bundle_adjust(rec, ba)
+        X_fit = _adjust(rec, pids, cfg)
     except Exception as e:  # a failed adjustment leaves the SfM cameras as they are
         info["reason"] = f"bundle adjustment failed: {e}"
         return cameras, None, info
-
     T_new = T.copy()
     for img in rec.images.values():
         T_new[int(img.name)][:3, :] = np.asarray(img.cam_from_world().matrix(), np.float64)
@@ -220,8 +267,9 @@ def refine_with_tracks(
     better = after < before or share_after >= share_before + cfg.min_inlier_gain
     if not np.isfinite(T_new).all() or not better:
         info["reason"] = (
-            f"the adjustment did not lower the median track error ({before:.3f} -> {after:.3f} px) "
-            f"nor explain more of the tracks ({share_before:.3f} -> {share_after:.3f} of them within {cfg.inlier_px} px)"
+            f"the adjustment did not lower the median track error ({before:.3f} -> {after:.3f} "
+            f"px) nor explain more of the tracks ({share_before:.3f} -> {share_after:.3f} of "
+            f"them within {cfg.inlier_px} px)"
         )
         return cameras, None, info
     if change.max() > cfg.max_rotation_change_deg:
@@ -231,23 +279,10 @@ def refine_with_tracks(
         )
         return cameras, None, info
 
-    # the refined track points, with their observations, as the sparse points
-    mean_err = (err_new * vis_k).sum(0) / np.maximum(vis_k.sum(0), 1)
-    ok = (mean_err <= cfg.max_point_error_px) & ((z > 0) | ~vis_k).all(0)
-    sel = np.flatnonzero(ok)
-    rgb = np.zeros((len(sel), 3), np.uint8)
-    if frames is not None and len(sel):
-        first = vis_k[:, sel].argmax(0)
-        pix = xy[first, keep[sel]]
-        h, w = frames.shape[1:3]
-        u = np.clip(pix[:, 0].astype(int), 0, w - 1)
-        v = np.clip(pix[:, 1].astype(int), 0, h - 1)
-        rgb = frames[first, v, u]
-    of, op = np.nonzero(vis_k[:, sel])
-    points = SparsePoints(
-        X_new[sel], rgb, mean_err[sel], of, op, xy[of, keep[sel][op]].astype(np.float32)
-    )
+    points = _refined_points(X_new, xy, keep, vis_k, err_new, z, frames, cfg.max_point_error_px)
     T_out, points, _ = normalize_gauge(T_new, points, rescale=True)
-    new = Cameras(K.copy(), T_out, cameras.width, cameras.height, list(cameras.names), dict(cameras.info))
-    info.update({"accepted": True, "reason": "refined", "points": int(len(sel))})
+    new = Cameras(
+        K.copy(), T_out, cameras.width, cameras.height, list(cameras.names), dict(cameras.info)
+    )
+    info.update({"accepted": True, "reason": "refined", "points": int(len(points))})
     return new, points, info

@@ -236,54 +236,63 @@ def _check_inputs(tracks: Tracks, cameras: Cameras, depth: Depth | None, sem_map
         raise ValueError(f"semantic maps {sem_maps.shape} must be [N={n}, C, h, w]")
 
 
-def window_features(
-    tracks: Tracks,
-    cameras: Cameras,
-    depth: Depth | None,
-    sem_maps: np.ndarray | None,  # [N, C, h, w] covering the image, or None
-    start: int,
-    cfg: FeatureConfig | None = None,
-) -> WindowFeatures:
-    """Feature trajectories of the window of frames [start, start + cfg.window) (clipped to the clip)."""
-    cfg = cfg or FeatureConfig()
-    _check_inputs(tracks, cameras, depth, sem_maps)
-    n = len(tracks.xy)
-    stop = min(n, start + cfg.window)
-    frames = np.arange(start, stop)
-    nt = len(frames)
-    ref = nt // 2
+@dataclass
+class _Window:
+    """The arrays that the channel groups of one window share, and the feature array they fill."""
+
+    xy: np.ndarray  # [T, K, 2] float64 positions (invisible ones set to the reference position)
+    vis: np.ndarray  # [T, K] bool
+    ref: int  # the reference frame's position in the window
+    width: int
+    height: int
+    unit: float  # residual unit, pixels
+    feats: np.ndarray  # [T, K, C] float32, channels CHANNELS
+
+    @property
+    def size(self) -> float:
+        return float(max(self.width, self.height))
+
+    def put(self, name: str, value: np.ndarray) -> None:
+        self.feats[..., CH[name]] = value
+
+
+def _select_tracks(
+    tracks: Tracks, frames: np.ndarray, ref: int, cfg: FeatureConfig, width: int, height: int
+) -> np.ndarray:
+    """The tracks of a window: visible in its reference frame and in ``min_visible`` of its
+    frames, at most ``max_tracks`` of them spread over the reference frame."""
     vis_all = tracks.visible[frames]  # [T, K_all]
-    keep = vis_all[ref] & (vis_all.sum(0) >= min(cfg.min_visible, nt))
+    keep = vis_all[ref] & (vis_all.sum(0) >= min(cfg.min_visible, len(frames)))
     ids = np.flatnonzero(keep)
     if len(ids) > cfg.max_tracks > 0:
-        ids = _spread(tracks.xy[frames[ref], ids], ids, cfg.max_tracks, cameras.width, cameras.height)
-    xy = tracks.xy[frames][:, ids].astype(np.float64)  # [T, K, 2]
-    vis = vis_all[:, ids]
-    k = len(ids)
-    W, H = cameras.width, cameras.height
-    size = float(max(W, H))
-    unit = cfg.residual_unit * size
-    feats = np.zeros((nt, k, len(CHANNELS)), np.float32)
-    if k == 0:
-        return WindowFeatures(frames, ref, ids, xy.transpose(1, 0, 2).astype(np.float32), vis.T, feats.transpose(1, 0, 2), np.zeros((0, cfg.sem_components), np.float32))
-    xy = np.where(vis[..., None], xy, xy[ref][None])  # invisible positions are never used; keep them finite
+        ids = _spread(tracks.xy[frames[ref], ids], ids, cfg.max_tracks, width, height)
+    return ids
+
+
+def _position_channels(w: _Window, window: int) -> np.ndarray:
+    """Position, offset to the previous frame, visibility and time; returns prev_ok [T, K]
+    (visible in the frame and the one before)."""
+    xy, vis, size = w.xy, w.vis, w.size
+    nt, k = vis.shape
     prev_ok = np.zeros_like(vis)
     prev_ok[1:] = vis[1:] & vis[:-1]
     dxy = np.zeros_like(xy)
     dxy[1:] = xy[1:] - xy[:-1]
+    w.put("x", (xy[..., 0] - w.width / 2) / size * vis)
+    w.put("y", (xy[..., 1] - w.height / 2) / size * vis)
+    w.put("dx", dxy[..., 0] / (0.01 * size) * prev_ok)
+    w.put("dy", dxy[..., 1] / (0.01 * size) * prev_ok)
+    w.put("vis", vis.astype(np.float32))
+    w.put("time", np.broadcast_to(((np.arange(nt) - w.ref) / max(window, 1))[:, None], (nt, k)))
+    return prev_ok
 
-    def put(name: str, value: np.ndarray) -> None:
-        feats[..., CH[name]] = value
 
-    put("x", (xy[..., 0] - W / 2) / size * vis)
-    put("y", (xy[..., 1] - H / 2) / size * vis)
-    put("dx", dxy[..., 0] / (0.01 * size) * prev_ok)
-    put("dy", dxy[..., 1] / (0.01 * size) * prev_ok)
-    put("vis", vis.astype(np.float32))
-    put("time", np.broadcast_to(((np.arange(nt) - ref) / max(cfg.window, 1))[:, None], (nt, k)))
-
-    # homographies: previous frame -> t, and reference -> t
-    thr = cfg.ransac_share * size
+def _homography_channels(w: _Window, prev_ok: np.ndarray, ransac_share: float) -> np.ndarray:
+    """Residuals against the homographies previous frame -> t and reference -> t (what explains
+    a panning or still camera); returns ref_ok [T, K] (visible in the frame and the reference)."""
+    xy, vis, ref, size, unit = w.xy, w.vis, w.ref, w.size, w.unit
+    nt = len(xy)
+    thr = ransac_share * size
     H1 = _fit_homographies(xy[:-1], xy[1:], prev_ok[1:], thr)  # [T-1]
     pred1 = np.zeros_like(xy)
     h1_ok = prev_ok.copy()
@@ -292,72 +301,86 @@ def window_features(
         pred1[1:] = _apply_h(np.nan_to_num(H1), xy[:-1])
         h1_ok[1:] &= fit[:, None]
     r1vec = np.where(h1_ok[..., None], xy - pred1, 0.0)
-    put("hx", r1vec[..., 0] / (0.01 * size))
-    put("hy", r1vec[..., 1] / (0.01 * size))
+    w.put("hx", r1vec[..., 0] / (0.01 * size))
+    w.put("hy", r1vec[..., 1] / (0.01 * size))
     r1 = np.linalg.norm(r1vec, axis=-1)
-    put("res_h1", _log_res(r1, unit) * h1_ok)
-    put("res_h1_rel", _relative(r1, h1_ok, unit))
+    w.put("res_h1", _log_res(r1, unit) * h1_ok)
+    w.put("res_h1_rel", _relative(r1, h1_ok, unit))
     ref_ok = vis & vis[ref][None]
-    Hr = _fit_homographies(np.broadcast_to(xy[ref], xy.shape), xy, ref_ok, thr)
+    src = np.broadcast_to(xy[ref], xy.shape)
+    Hr = _fit_homographies(src, xy, ref_ok, thr)
     fitr = ~np.isnan(Hr[:, 0, 0])
     href_ok = ref_ok & fitr[:, None]
     href_ok[ref] = False
-    rr = np.linalg.norm(xy - _apply_h(np.nan_to_num(Hr), np.broadcast_to(xy[ref], xy.shape)), axis=-1) * href_ok
-    put("res_href", _log_res(rr, unit) * href_ok)
-    put("res_href_rel", _relative(rr, href_ok, unit))
+    rr = np.linalg.norm(xy - _apply_h(np.nan_to_num(Hr), src), axis=-1) * href_ok
+    w.put("res_href", _log_res(rr, unit) * href_ok)
+    w.put("res_href_rel", _relative(rr, href_ok, unit))
+    return ref_ok
 
-    # cameras
-    Kmat = cameras.K[frames]
-    Tcw = cameras.T_cam_world[frames]
-    focal = 0.5 * (Kmat[:, 0, 0] + Kmat[:, 1, 1])
-    # scene scale: median depth of the tracks (from the depth maps, else from the baseline)
-    d_trk = np.zeros((nt, k))
-    conf = np.zeros((nt, k))
-    if depth is not None:
-        d_trk = _sample_depth(depth.depth[frames], xy).astype(np.float64) * vis
-        conf = _sample_depth(depth.confidence[frames], xy).astype(np.float64) * vis
-    has_d = d_trk > 0
-    T_rel_prev = np.einsum("tij,tjk->tik", Tcw[1:], np.linalg.inv(Tcw[:-1])) if nt > 1 else np.zeros((0, 4, 4))
-    T_t_ref = np.einsum("tij,jk->tik", Tcw, np.linalg.inv(Tcw[ref]))  # ref camera -> camera t
+
+def _scene_scale(d_trk: np.ndarray, has_d: np.ndarray, T_t_ref: np.ndarray) -> float:
+    """The window's scene scale: the median depth of its tracks, else ten times its largest
+    baseline to the reference camera."""
     if has_d.sum() >= 4:
         scale = float(np.median(d_trk[has_d]))
     else:
         base = np.linalg.norm(T_t_ref[:, :3, 3], axis=-1)
         scale = float(max(base.max(), 1e-9)) * 10.0
-    scale = max(scale, 1e-12)
-    put("focal", np.broadcast_to(np.log(focal / size)[:, None], (nt, k)))
+    return max(scale, 1e-12)
+
+
+def _camera_channels(
+    w: _Window, focal: np.ndarray, Tcw: np.ndarray, T_t_ref: np.ndarray, scale: float
+) -> np.ndarray:
+    """Focal length, motion between adjacent cameras, baseline and rotation to the reference
+    camera; returns the baselines to the reference [T] in units of the scene scale."""
+    nt, k = w.vis.shape
+    w.put("focal", np.broadcast_to(np.log(focal / w.size)[:, None], (nt, k)))
     if nt > 1:
+        T_rel_prev = np.einsum("tij,tjk->tik", Tcw[1:], np.linalg.inv(Tcw[:-1]))
         dR = np.zeros((nt, 3))
         dt = np.zeros((nt, 3))
         dR[1:] = _axis_angle(T_rel_prev[:, :3, :3])
         dt[1:] = T_rel_prev[:, :3, 3] / scale
         for i, name in enumerate(("drx", "dry", "drz")):
-            put(name, np.broadcast_to(10.0 * dR[:, i : i + 1], (nt, k)))
+            w.put(name, np.broadcast_to(10.0 * dR[:, i : i + 1], (nt, k)))
         for i, name in enumerate(("dtx", "dty", "dtz")):
-            put(name, np.broadcast_to(10.0 * dt[:, i : i + 1], (nt, k)))
+            w.put(name, np.broadcast_to(10.0 * dt[:, i : i + 1], (nt, k)))
     base_ref = np.linalg.norm(T_t_ref[:, :3, 3], axis=-1) / scale
     rot_ref = np.linalg.norm(_axis_angle(T_t_ref[:, :3, :3]), axis=-1)
-    put("base_ref", np.broadcast_to(np.log1p(100.0 * base_ref)[:, None], (nt, k)))
-    put("rot_ref", np.broadcast_to(10.0 * rot_ref[:, None], (nt, k)))
+    w.put("base_ref", np.broadcast_to(np.log1p(100.0 * base_ref)[:, None], (nt, k)))
+    w.put("rot_ref", np.broadcast_to(10.0 * rot_ref[:, None], (nt, k)))
+    return base_ref
 
-    # depth channels
+
+def _depth_channels(
+    w: _Window, d_trk: np.ndarray, conf: np.ndarray, has_d: np.ndarray, scale: float
+) -> None:
+    """Log depth relative to the scene scale, its change, the confidence, whether it is known."""
     logd = np.where(has_d, np.log(np.maximum(d_trk, 1e-12) / scale), 0.0)
-    put("logd", logd)
+    w.put("logd", logd)
     dlogd = np.zeros_like(logd)
     both = np.zeros_like(has_d)
     both[1:] = has_d[1:] & has_d[:-1]
     dlogd[1:] = logd[1:] - logd[:-1]
-    put("dlogd", 10.0 * dlogd * both)
-    put("conf", conf)
-    put("has_depth", has_d.astype(np.float32))
+    w.put("dlogd", 10.0 * dlogd * both)
+    w.put("conf", conf)
+    w.put("has_depth", has_d.astype(np.float32))
 
-    # normalised camera coordinates
-    Kinv = np.linalg.inv(Kmat)
-    xh = np.concatenate([xy, np.ones_like(xy[..., :1])], -1)
-    xn3 = np.einsum("tij,tkj->tki", Kinv, xh)
-    xn = xn3[..., :2] / xn3[..., 2:]
 
-    # Sampson error to the reference frame: x_t^T F x_ref with F from the relative pose
+def _sampson_channels(
+    w: _Window,
+    Kinv: np.ndarray,
+    xh: np.ndarray,
+    T_t_ref: np.ndarray,
+    scale: float,
+    ref_ok: np.ndarray,
+    base_ref: np.ndarray,
+) -> None:
+    """Sampson error to the reference frame, x_t^T F x_ref with F from the relative pose
+    (meaningful under parallax: frames with no baseline are left out)."""
+    xy, ref, unit = w.xy, w.ref, w.unit
+    k = xy.shape[1]
     R_tr, t_tr = T_t_ref[:, :3, :3], T_t_ref[:, :3, 3]
     E = np.einsum("tij,tjk->tik", _skew(t_tr / scale), R_tr)
     Fm = np.einsum("tji,tjk,kl->til", Kinv, E, Kinv[ref])  # K_t^-T E K_ref^-1
@@ -370,41 +393,117 @@ def window_features(
     samp_ok = ref_ok & (base_ref > 1e-4)[:, None]
     samp_ok[ref] = False
     samp = samp * samp_ok
-    put("res_samp", _log_res(samp, unit) * samp_ok)
-    put("res_samp_rel", _relative(samp, samp_ok, unit))
+    w.put("res_samp", _log_res(samp, unit) * samp_ok)
+    w.put("res_samp_rel", _relative(samp, samp_ok, unit))
 
-    # reprojection residual of the triangulated static point
+
+def _triangulation_channels(
+    w: _Window, xn: np.ndarray, Tcw: np.ndarray, focal: np.ndarray, scale: float
+) -> None:
+    """Reprojection residual (pixels) of the track's point triangulated over the window."""
+    vis, size, unit = w.vis, w.size, w.unit
     Tn = Tcw.copy()
     Tn[:, :3, 3] /= scale
     tri = _triangulate_residual(xn, vis, Tn) * focal[:, None]
     tri = np.minimum(tri, 10.0 * size) * vis
-    put("res_tri", _log_res(tri, unit) * vis)
-    put("res_tri_rel", _relative(tri, vis, unit))
+    w.put("res_tri", _log_res(tri, unit) * vis)
+    w.put("res_tri_rel", _relative(tri, vis, unit))
 
-    # depth-based reprojection into the reference frame and depth inconsistency
+
+def _depth_reprojection_channels(
+    w: _Window,
+    xn3: np.ndarray,
+    d_trk: np.ndarray,
+    has_d: np.ndarray,
+    K_ref: np.ndarray,
+    T_t_ref: np.ndarray,
+    scale: float,
+) -> None:
+    """Unproject with the frame's depth, project into the reference frame: the residual there,
+    and the inconsistency with the reference frame's depth."""
+    xy, vis, ref, size, unit = w.xy, w.vis, w.ref, w.size, w.unit
+    X_cam = xn3 / xn3[..., 2:] * (d_trk / scale)[..., None]  # [T, K, 3] in camera t
+    T_ref_t = np.linalg.inv(T_t_ref)  # camera t -> ref camera
+    T_ref_t[:, :3, 3] /= scale
+    X_ref = np.einsum("tij,tkj->tki", T_ref_t[:, :3, :3], X_cam) + T_ref_t[:, None, :3, 3]
+    z = X_ref[..., 2]
+    front = z > 1e-6
+    proj = np.einsum("ij,tkj->tki", K_ref, X_ref / np.where(front, z, 1.0)[..., None])[..., :2]
+    dep_ok = has_d & has_d[ref][None] & vis & front
+    dep_ok[ref] = False
+    rd = np.linalg.norm(proj - xy[ref][None], axis=-1)
+    rd = np.minimum(rd, 10.0 * size) * dep_ok
+    w.put("res_dep", _log_res(rd, unit) * dep_ok)
+    w.put("res_dep_rel", _relative(rd, dep_ok, unit))
+    d_ref = d_trk[ref][None] / scale
+    incons = np.abs(z - d_ref) / np.maximum(d_ref, 1e-9)
+    w.put("dep_incons", np.log1p(10.0 * np.minimum(incons, 100.0)) * dep_ok)
+
+
+def window_features(
+    tracks: Tracks,
+    cameras: Cameras,
+    depth: Depth | None,
+    sem_maps: np.ndarray | None,  # [N, C, h, w] covering the image, or None
+    start: int,
+    cfg: FeatureConfig | None = None,
+) -> WindowFeatures:
+    """Feature trajectories of the window of frames [start, start + cfg.window) (clipped to
+    the clip)."""
+    cfg = cfg or FeatureConfig()
+    _check_inputs(tracks, cameras, depth, sem_maps)
+    n = len(tracks.xy)
+    frames = np.arange(start, min(n, start + cfg.window))
+    nt = len(frames)
+    ref = nt // 2
+    W, H = cameras.width, cameras.height
+    ids = _select_tracks(tracks, frames, ref, cfg, W, H)
+    xy = tracks.xy[frames][:, ids].astype(np.float64)  # [T, K, 2]
+    vis = tracks.visible[frames][:, ids]
+    k = len(ids)
+    feats = np.zeros((nt, k, len(CHANNELS)), np.float32)
+    if k == 0:
+        xy32 = xy.transpose(1, 0, 2).astype(np.float32)
+        sem = np.zeros((0, cfg.sem_components), np.float32)
+        return WindowFeatures(frames, ref, ids, xy32, vis.T, feats.transpose(1, 0, 2), sem)
+    # invisible positions are never used; keep them finite
+    xy = np.where(vis[..., None], xy, xy[ref][None])
+    w = _Window(xy, vis, ref, W, H, cfg.residual_unit * float(max(W, H)), feats)
+    prev_ok = _position_channels(w, cfg.window)
+    ref_ok = _homography_channels(w, prev_ok, cfg.ransac_share)
+
+    Kmat = cameras.K[frames]
+    Tcw = cameras.T_cam_world[frames]
+    focal = 0.5 * (Kmat[:, 0, 0] + Kmat[:, 1, 1])
+    d_trk = np.zeros((nt, k))
+    conf = np.zeros((nt, k))
     if depth is not None:
-        X_cam = xn3 / xn3[..., 2:] * (d_trk / scale)[..., None]  # [T, K, 3] in camera t
-        T_ref_t = np.linalg.inv(T_t_ref)  # camera t -> ref camera
-        T_ref_t[:, :3, 3] /= scale
-        X_ref = np.einsum("tij,tkj->tki", T_ref_t[:, :3, :3], X_cam) + T_ref_t[:, None, :3, 3]
-        z = X_ref[..., 2]
-        front = z > 1e-6
-        proj = np.einsum("ij,tkj->tki", Kmat[ref], X_ref / np.where(front, z, 1.0)[..., None])[..., :2]
-        dep_ok = has_d & has_d[ref][None] & vis & front
-        dep_ok[ref] = False
-        rd = np.linalg.norm(proj - xy[ref][None], axis=-1)
-        rd = np.minimum(rd, 10.0 * size) * dep_ok
-        put("res_dep", _log_res(rd, unit) * dep_ok)
-        put("res_dep_rel", _relative(rd, dep_ok, unit))
-        d_ref = d_trk[ref][None] / scale
-        incons = np.abs(z - d_ref) / np.maximum(d_ref, 1e-9)
-        put("dep_incons", np.log1p(10.0 * np.minimum(incons, 100.0)) * dep_ok)
+        d_trk = _sample_depth(depth.depth[frames], xy).astype(np.float64) * vis
+        conf = _sample_depth(depth.confidence[frames], xy).astype(np.float64) * vis
+    has_d = d_trk > 0
+    T_t_ref = np.einsum("tij,jk->tik", Tcw, np.linalg.inv(Tcw[ref]))  # ref camera -> camera t
+    scale = _scene_scale(d_trk, has_d, T_t_ref)
+    base_ref = _camera_channels(w, focal, Tcw, T_t_ref, scale)
+    _depth_channels(w, d_trk, conf, has_d, scale)
+
+    # normalised camera coordinates
+    Kinv = np.linalg.inv(Kmat)
+    xh = np.concatenate([xy, np.ones_like(xy[..., :1])], -1)
+    xn3 = np.einsum("tij,tkj->tki", Kinv, xh)
+    xn = xn3[..., :2] / xn3[..., 2:]
+    _sampson_channels(w, Kinv, xh, T_t_ref, scale, ref_ok, base_ref)
+    _triangulation_channels(w, xn, Tcw, focal, scale)
+    if depth is not None:
+        _depth_reprojection_channels(w, xn3, d_trk, has_d, Kmat[ref], T_t_ref, scale)
 
     traj = feats.transpose(1, 0, 2).copy()  # [K, T, C]
     traj[~vis.T] = 0.0
     traj[..., CH["time"]] = feats[..., CH["time"]].T  # time is known for every frame
-    sem = _semantic(sem_maps[frames] if sem_maps is not None else None, xy, vis, W, H, cfg.sem_components)
-    return WindowFeatures(frames, ref, ids, xy.transpose(1, 0, 2).astype(np.float32), vis.T.copy(), np.nan_to_num(traj).astype(np.float32), sem)
+    maps = sem_maps[frames] if sem_maps is not None else None
+    sem = _semantic(maps, xy, vis, W, H, cfg.sem_components)
+    xy32 = xy.transpose(1, 0, 2).astype(np.float32)
+    traj = np.nan_to_num(traj).astype(np.float32)
+    return WindowFeatures(frames, ref, ids, xy32, vis.T.copy(), traj, sem)
 
 
 def _semantic(maps: np.ndarray | None, xy: np.ndarray, vis: np.ndarray, W: int, H: int, comps: int) -> np.ndarray:

@@ -156,6 +156,148 @@ def _region_means(labels: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out / np.maximum(counts, 1)[:, None]
 
 
+def _region_semantics(sp: np.ndarray, features: np.ndarray, n: int) -> np.ndarray:
+    """[n, C] mean semantic feature of each of the n superpixels ``sp`` [H, W]: the nearest
+    feature cell of every other pixel, averaged per superpixel (``features`` [C, h, w] covers the
+    image at any resolution)."""
+    if features.ndim != 3:
+        raise ValueError(f"RegionSegmenter: features must be [C, h, w], got {features.shape}")
+    h, w = sp.shape
+    c, fh, fw = features.shape
+    ys = np.arange(0, h, 2)
+    xs = np.arange(0, w, 2)
+    iy = np.minimum(((ys + 0.5) * fh / h).astype(int), fh - 1)
+    ix = np.minimum(((xs + 0.5) * fw / w).astype(int), fw - 1)
+    cell = (iy[:, None] * fw + ix[None, :]).ravel()
+    lab_sub = sp[ys][:, xs].ravel()
+    flat = np.asarray(features, np.float32).reshape(c, -1)[:, cell]  # [C, P]
+    cnt = np.bincount(lab_sub, minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(lab_sub, flat[i], minlength=n) for i in range(c)], -1)
+    sem = sums / np.maximum(cnt, 1)[:, None]
+    # superpixels missed by the subsampling take their centre pixel's cell
+    missing = np.flatnonzero(cnt == 0)
+    if len(missing):
+        yy, xx = np.nonzero(np.isin(sp, missing))
+        first = {}
+        for y_, x_ in zip(yy, xx):
+            first.setdefault(int(sp[y_, x_]), (y_, x_))
+        for lbl, (y_, x_) in first.items():
+            fy = min(int((y_ + 0.5) * fh / h), fh - 1)
+            fx = min(int((x_ + 0.5) * fw / w), fw - 1)
+            sem[lbl] = features[:, fy, fx]
+    return sem
+
+
+def _adjacency(sp: np.ndarray, lab: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The adjacent superpixel pairs (keys lo * n + hi, sorted), their boundary lengths and the
+    Lab gradient summed along each boundary."""
+    gx = np.abs(np.diff(lab, axis=1)).sum(-1)  # [H, W-1]
+    gy = np.abs(np.diff(lab, axis=0)).sum(-1)  # [H-1, W]
+    a = np.concatenate([sp[:, :-1].ravel(), sp[:-1, :].ravel()])
+    b = np.concatenate([sp[:, 1:].ravel(), sp[1:, :].ravel()])
+    g = np.concatenate([gx.ravel(), gy.ravel()])
+    keep = a != b
+    a, b, g = a[keep], b[keep], g[keep]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo.astype(np.int64) * n + hi
+    uniq, inv = np.unique(key, return_inverse=True)
+    blen = np.bincount(inv).astype(np.float64)
+    bsum = np.bincount(inv, g).astype(np.float64)
+    return uniq, blen, bsum
+
+
+def _greedy_merge(
+    colour: np.ndarray,  # [n, 3] mean Lab per region (updated in place)
+    sem: np.ndarray | None,  # [n, C] mean semantic features per region (updated in place)
+    count: np.ndarray,  # [n] pixels per region (updated in place)
+    pairs: np.ndarray,  # [E] adjacent pairs as lo * n + hi
+    blen: np.ndarray,  # [E] boundary lengths
+    bsum: np.ndarray,  # [E] summed boundary gradients
+    cfg: RefineConfig,
+    max_size: float,
+) -> np.ndarray:
+    """Merge the closest adjacent pair of regions while one is closer than
+    ``cfg.merge_threshold`` and the merged region stays within ``max_size`` pixels; returns the
+    parent of each region [n] (a region merged into another points at it)."""
+    n = len(colour)
+    edges: dict[int, dict[int, list[float]]] = {i: {} for i in range(n)}
+    for k, length, gsum in zip(pairs.tolist(), blen.tolist(), bsum.tolist()):
+        i, j = divmod(k, n)
+        edges[i][j] = [length, gsum]
+        edges[j][i] = edges[i][j]
+    semn = None
+    if sem is not None:
+        semn = sem / (np.linalg.norm(sem, axis=1, keepdims=True) + 1e-8)
+
+    def dists(i: int, ks: np.ndarray, length: np.ndarray, gsum: np.ndarray) -> np.ndarray:
+        """Distances between region i and its neighbours ks (vectorised)."""
+        d = np.linalg.norm(colour[ks] - colour[i], axis=1) / cfg.colour_scale
+        if semn is not None:
+            d += cfg.semantic_weight * (1.0 - semn[ks] @ semn[i])
+        return d + cfg.edge_weight * gsum / np.maximum(length, 1.0) / cfg.colour_scale
+
+    # lazy heap of (distance, i, j, version of i, version of j); stale entries are skipped
+    ei, ej = divmod(pairs, n)
+    d0 = np.linalg.norm(colour[ei] - colour[ej], axis=1) / cfg.colour_scale
+    if semn is not None:
+        d0 += cfg.semantic_weight * (1.0 - np.einsum("kc,kc->k", semn[ei], semn[ej]))
+    d0 += cfg.edge_weight * bsum / np.maximum(blen, 1.0) / cfg.colour_scale
+    heap = [
+        (float(d), int(a), int(b), 0, 0)
+        for d, a, b in zip(d0, ei, ej)
+        if d <= cfg.merge_threshold
+    ]
+    heapq.heapify(heap)
+    parent = np.arange(n)
+    alive = np.ones(n, bool)
+    version = [0] * n
+    while heap:
+        d, i, j, vi, vj = heapq.heappop(heap)
+        if not (alive[i] and alive[j]) or version[i] != vi or version[j] != vj:
+            continue
+        if count[i] + count[j] > max_size:
+            continue
+        # merge j into i
+        tot = count[i] + count[j]
+        colour[i] = (colour[i] * count[i] + colour[j] * count[j]) / tot
+        if sem is not None:
+            sem[i] = (sem[i] * count[i] + sem[j] * count[j]) / tot
+            semn[i] = sem[i] / (np.linalg.norm(sem[i]) + 1e-8)
+        count[i] = tot
+        alive[j] = False
+        parent[j] = i
+        for k, (length, gsum) in edges.pop(j).items():
+            del edges[k][j]
+            if k == i:
+                continue
+            if k in edges[i]:
+                edges[i][k][0] += length
+                edges[i][k][1] += gsum
+            else:
+                edges[i][k] = [length, gsum]
+                edges[k][i] = edges[i][k]
+        version[i] += 1
+        if not edges[i]:
+            continue
+        ks = np.fromiter(edges[i].keys(), np.int64, len(edges[i]))
+        lg = np.array(list(edges[i].values()))
+        for k, dk in zip(ks.tolist(), dists(i, ks, lg[:, 0], lg[:, 1]).tolist()):
+            if dk <= cfg.merge_threshold:
+                a_, b_ = (i, k) if i < k else (k, i)
+                heapq.heappush(heap, (dk, a_, b_, version[a_], version[b_]))
+    return parent
+
+
+def _roots(parent: np.ndarray) -> np.ndarray:
+    """The root of every node of a forest given by ``parent`` [n]."""
+    root = parent.copy()
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            return root
+        root = nxt
+
+
 class RegionSegmenter:
     """Superpixels merged bottom-up by colour, semantic features and boundary edges.
 
@@ -186,6 +328,7 @@ class RegionSegmenter:
         self.labels = self._merge(sp, lab, features)
 
     def _merge(self, sp: np.ndarray, lab: np.ndarray, features: np.ndarray | None) -> np.ndarray:
+        """[H, W] region labels: the superpixels ``sp`` merged greedily, closest pair first."""
         cfg = self.cfg
         h, w = sp.shape
         n = int(sp.max()) + 1
@@ -193,113 +336,11 @@ class RegionSegmenter:
         colour = _region_means(sp, lab, n)  # [n, 3]
         sem = None
         if features is not None and cfg.semantic_weight > 0:
-            if features.ndim != 3:
-                raise ValueError(f"RegionSegmenter: features must be [C, h, w], got {features.shape}")
-            # nearest feature cell of every other pixel, averaged per superpixel
-            c, fh, fw = features.shape
-            ys = np.arange(0, h, 2)
-            xs = np.arange(0, w, 2)
-            iy = np.minimum(((ys + 0.5) * fh / h).astype(int), fh - 1)
-            ix = np.minimum(((xs + 0.5) * fw / w).astype(int), fw - 1)
-            cell = (iy[:, None] * fw + ix[None, :]).ravel()
-            lab_sub = sp[ys][:, xs].ravel()
-            flat = np.asarray(features, np.float32).reshape(c, -1)[:, cell]  # [C, P]
-            cnt = np.bincount(lab_sub, minlength=n).astype(np.float64)
-            sem = np.stack([np.bincount(lab_sub, flat[i], minlength=n) for i in range(c)], -1) / np.maximum(cnt, 1)[:, None]
-            # superpixels missed by the subsampling take their centre pixel's cell
-            missing = np.flatnonzero(cnt == 0)
-            if len(missing):
-                yy, xx = np.nonzero(np.isin(sp, missing))
-                first = {}
-                for y_, x_ in zip(yy, xx):
-                    first.setdefault(int(sp[y_, x_]), (y_, x_))
-                for lbl, (y_, x_) in first.items():
-                    sem[lbl] = features[:, min(int((y_ + 0.5) * fh / h), fh - 1), min(int((x_ + 0.5) * fw / w), fw - 1)]
-        # gradient magnitude of Lab, for boundary strength
-        gx = np.abs(np.diff(lab, axis=1)).sum(-1)  # [H, W-1]
-        gy = np.abs(np.diff(lab, axis=0)).sum(-1)  # [H-1, W]
-        # adjacency with boundary length and summed gradient
-        a = np.concatenate([sp[:, :-1].ravel(), sp[:-1, :].ravel()])
-        b = np.concatenate([sp[:, 1:].ravel(), sp[1:, :].ravel()])
-        g = np.concatenate([gx.ravel(), gy.ravel()])
-        keep = a != b
-        a, b, g = a[keep], b[keep], g[keep]
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
-        key = lo.astype(np.int64) * n + hi
-        uniq, inv = np.unique(key, return_inverse=True)
-        blen = np.bincount(inv).astype(np.float64)
-        bsum = np.bincount(inv, g).astype(np.float64)
-        edges: dict[int, dict[int, list[float]]] = {i: {} for i in range(n)}
-        for k, length, gsum in zip(uniq.tolist(), blen.tolist(), bsum.tolist()):
-            i, j = divmod(k, n)
-            edges[i][j] = [length, gsum]
-            edges[j][i] = edges[i][j]
-
+            sem = _region_semantics(sp, features, n)
+        pairs, blen, bsum = _adjacency(sp, lab, n)
         max_size = cfg.max_region_share * h * w
-        semn = None
-        if sem is not None:
-            semn = sem / (np.linalg.norm(sem, axis=1, keepdims=True) + 1e-8)
-
-        def dists(i: int, ks: np.ndarray, length: np.ndarray, gsum: np.ndarray) -> np.ndarray:
-            """Distances between region i and its neighbours ks (vectorised)."""
-            d = np.linalg.norm(colour[ks] - colour[i], axis=1) / cfg.colour_scale
-            if semn is not None:
-                d += cfg.semantic_weight * (1.0 - semn[ks] @ semn[i])
-            return d + cfg.edge_weight * gsum / np.maximum(length, 1.0) / cfg.colour_scale
-
-        # lazy heap of (distance, i, j, version of i, version of j); stale entries are skipped
-        ei, ej = divmod(uniq, n)
-        d0 = np.linalg.norm(colour[ei] - colour[ej], axis=1) / cfg.colour_scale
-        if semn is not None:
-            d0 += cfg.semantic_weight * (1.0 - np.einsum("kc,kc->k", semn[ei], semn[ej]))
-        d0 += cfg.edge_weight * bsum / np.maximum(blen, 1.0) / cfg.colour_scale
-        heap = [(float(d), int(a), int(b), 0, 0) for d, a, b in zip(d0, ei, ej) if d <= cfg.merge_threshold]
-        heapq.heapify(heap)
-        parent = np.arange(n)
-        alive = np.ones(n, bool)
-        version = [0] * n
-        while heap:
-            d, i, j, vi, vj = heapq.heappop(heap)
-            if not (alive[i] and alive[j]) or version[i] != vi or version[j] != vj:
-                continue
-            if count[i] + count[j] > max_size:
-                continue
-            # merge j into i
-            tot = count[i] + count[j]
-            colour[i] = (colour[i] * count[i] + colour[j] * count[j]) / tot
-            if sem is not None:
-                sem[i] = (sem[i] * count[i] + sem[j] * count[j]) / tot
-                semn[i] = sem[i] / (np.linalg.norm(sem[i]) + 1e-8)
-            count[i] = tot
-            alive[j] = False
-            parent[j] = i
-            for k, (length, gsum) in edges.pop(j).items():
-                del edges[k][j]
-                if k == i:
-                    continue
-                if k in edges[i]:
-                    edges[i][k][0] += length
-                    edges[i][k][1] += gsum
-                else:
-                    edges[i][k] = [length, gsum]
-                    edges[k][i] = edges[i][k]
-            version[i] += 1
-            if not edges[i]:
-                continue
-            ks = np.fromiter(edges[i].keys(), np.int64, len(edges[i]))
-            lg = np.array(list(edges[i].values()))
-            for k, dk in zip(ks.tolist(), dists(i, ks, lg[:, 0], lg[:, 1]).tolist()):
-                if dk <= cfg.merge_threshold:
-                    a_, b_ = (i, k) if i < k else (k, i)
-                    heapq.heappush(heap, (dk, a_, b_, version[a_], version[b_]))
-        # resolve parents
-        root = parent.copy()
-        while True:
-            nxt = root[root]
-            if np.array_equal(nxt, root):
-                break
-            root = nxt
-        return root[sp]
+        parent = _greedy_merge(colour, sem, count, pairs, blen, bsum, cfg, max_size)
+        return _roots(parent)[sp]
 
     def query_point(self, xy: tuple[float, float]) -> np.ndarray:
         if self.labels is None:

@@ -191,6 +191,150 @@ def _make_optimizers(
     return opts
 
 
+@dataclass
+class _State:
+    """Everything a training carries from one iteration to the next (what a checkpoint holds)."""
+
+    params: Gaussians
+    optimizers: dict[str, torch.optim.Optimizer]
+    pose_delta: Tensor  # [V, 6] twists of the pose corrections
+    pose_opt: torch.optim.Optimizer | None
+    densify: dict[str, Tensor]  # splatting.strategy's statistics
+    gen: torch.Generator  # the view order and densification
+    bg_gen: torch.Generator  # the random backgrounds (its own stream: the view order is unchanged)
+    curve: list[dict] = field(default_factory=list)
+    step: int = 0  # iterations done
+    order: list[int] = field(default_factory=list)  # views left in the current epoch
+    running: float | None = None  # smoothed loss
+    spent: tuple[float, float] = (0.0, 0.0)  # wall and CPU seconds of earlier (resumed) calls
+
+
+def _fresh_state(params: Gaussians, cfg: TrainConfig, scale: float, views: int) -> _State:
+    dev, dt = params["means"].device, params["means"].dtype
+    params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+    pose_delta = torch.zeros(views, 6, dtype=dt, device=dev, requires_grad=cfg.pose_refine)
+    return _State(
+        params=params,
+        optimizers=_make_optimizers(params, cfg, scale),
+        pose_delta=pose_delta,
+        pose_opt=torch.optim.Adam([pose_delta], lr=cfg.lr_pose) if cfg.pose_refine else None,
+        densify=strategy.init_state(params["means"].shape[0], dev),
+        gen=torch.Generator().manual_seed(cfg.seed),
+        bg_gen=torch.Generator().manual_seed(cfg.seed + 1),
+    )
+
+
+def _resume(state: _State, path: Path, cfg: TrainConfig, scale: float) -> _State:
+    """``state`` replaced by the checkpoint at ``path`` (written by :func:`_save`)."""
+    saved = torch.load(path, map_location=state.params["means"].device, weights_only=False)
+    params = {k: v.detach().clone().requires_grad_(True) for k, v in saved["params"].items()}
+    optimizers = _make_optimizers(params, cfg, scale)
+    for name, opt in optimizers.items():
+        opt.load_state_dict(saved["optimizers"][name])
+    pose_delta, pose_opt = state.pose_delta, state.pose_opt
+    if pose_opt is not None:
+        pose_delta = saved["pose_delta"].clone().requires_grad_(True)
+        pose_opt = torch.optim.Adam([pose_delta], lr=cfg.lr_pose)
+        pose_opt.load_state_dict(saved["pose_opt"])
+    state.gen.set_state(saved["generator"])
+    if "bg_generator" in saved:
+        state.bg_gen.set_state(saved["bg_generator"])
+    return _State(
+        params=params,
+        optimizers=optimizers,
+        pose_delta=pose_delta,
+        pose_opt=pose_opt,
+        densify=saved["densify"],
+        gen=state.gen,
+        bg_gen=state.bg_gen,
+        curve=saved["curve"],
+        step=saved["step"],
+        order=saved["order"],
+        running=saved["running"],
+        spent=tuple(saved.get("spent", (0.0, 0.0))),
+    )
+
+
+def _save(state: _State, path: Path, step: int, spent: tuple[float, float]) -> None:
+    payload = {
+        "params": {k: v.detach() for k, v in state.params.items()},
+        "optimizers": {k: o.state_dict() for k, o in state.optimizers.items()},
+        "pose_delta": state.pose_delta.detach(),
+        "pose_opt": state.pose_opt.state_dict() if state.pose_opt is not None else None,
+        "densify": state.densify,
+        "generator": state.gen.get_state(),
+        "bg_generator": state.bg_gen.get_state(),
+        "curve": state.curve,
+        "step": step,
+        "order": state.order,
+        "running": state.running,
+        "spent": spent,
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def _pose(state: _State, T0: Tensor, v: int, cfg: TrainConfig) -> Tensor:
+    """[4, 4] the pose of view v, with its learned correction when pose refinement is on."""
+    return se3_exp(state.pose_delta[v : v + 1])[0] @ T0[v] if cfg.pose_refine else T0[v]
+
+
+def _step(
+    state: _State,
+    data: TrainViews,
+    step: int,
+    cfg: TrainConfig,
+    scale: float,
+    background: Tensor,
+) -> tuple[RenderOutput, Tensor, int]:
+    """One iteration on the next view of the epoch: learning rate, render, loss, gradients,
+    optimiser steps, densification. Returns the render, the loss and the view's index."""
+    V, H, W = data.images.shape[0], data.height, data.width
+    if "means" in state.optimizers:
+        decay = math.log(cfg.lr_means_final / cfg.lr_means) if cfg.lr_means > 0 else 0.0
+        frac = (step - 1) / max(cfg.iterations - 1, 1)
+        state.optimizers["means"].param_groups[0]["lr"] = cfg.lr_means * scale * math.exp(decay * frac)
+    if not state.order:
+        state.order = torch.randperm(V, generator=state.gen).tolist()
+    v = state.order.pop()
+    max_degree = min(cfg.sh_degree, sh_degree_of(state.params))
+    degree = min(max_degree, (step - 1) // max(cfg.sh_increase_every, 1))
+    T = _pose(state, data.T_cam_world, v, cfg)
+    out = render(state.params, T, data.K[v], W, H, sh_degree=degree, background=background)
+    out.means2d.retain_grad()
+    weight = None if data.weights is None else data.weights[v]
+    loss = photometric_loss(out.color, data.images[v], weight, cfg.ssim_lambda)
+    loss.backward()
+    if out.means2d.grad is not None:
+        strategy.accumulate(state.densify, out.means2d.grad, out.radii, W, H)
+    for opt in [*state.optimizers.values(), state.pose_opt]:
+        if opt is not None:
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+    strategy.refine(
+        state.params, state.optimizers, state.densify, cfg.densify, step, cfg.iterations, scale,
+        state.gen,
+    )
+    return out, loss.detach(), v
+
+
+def _curve_point(
+    state: _State, data: TrainViews, out: RenderOutput, v: int, step: int, wall_s: float
+) -> dict:
+    """The training curve's entry after ``step``: smoothed loss, PSNR of the view just trained
+    (on its weighted pixels), model size."""
+    with torch.no_grad():
+        mask = None if data.weights is None else data.weights[v] > 0.5
+        p = psnr(out.color.detach().clamp(0, 1), data.images[v], mask)
+    return {
+        "step": step,
+        "loss": round(state.running, 6),
+        "psnr": round(p, 3),
+        "gaussians": int(state.params["means"].shape[0]),
+        "wall_s": round(wall_s, 2),
+    }
+
+
 def train(
     params: Gaussians,
     views: TrainViews,
@@ -210,143 +354,56 @@ def train(
     warm_up_threads()  # a resumed run must compute what the interrupted one did (common/threads.py)
     check_params(params)
     dev, dt = params["means"].device, params["means"].dtype
-    images = views.images.to(dev, dt)
-    weights = None if views.weights is None else views.weights.to(dev, dt)
-    K_all = views.K.to(dev, dt)
-    T0 = views.T_cam_world.to(dev, dt)
-    V, H, W = images.shape[0], views.height, views.width
+    data = TrainViews(
+        images=views.images.to(dev, dt),
+        K=views.K.to(dev, dt),
+        T_cam_world=views.T_cam_world.to(dev, dt),
+        weights=None if views.weights is None else views.weights.to(dev, dt),
+    )
+    V = data.images.shape[0]
     bg = torch.tensor(cfg.background, dtype=dt, device=dev)
-    max_degree = min(cfg.sh_degree, sh_degree_of(params))
-
-    params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-    scale = scene_scale(T0, params["means"].detach())
-    optimizers = _make_optimizers(params, cfg, scale)
-    pose_delta = torch.zeros(V, 6, dtype=dt, device=dev, requires_grad=cfg.pose_refine)
-    pose_opt = torch.optim.Adam([pose_delta], lr=cfg.lr_pose) if cfg.pose_refine else None
-    dstate = strategy.init_state(params["means"].shape[0], dev)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    bg_gen = torch.Generator().manual_seed(cfg.seed + 1)  # its own stream: the view order is unchanged
-    curve: list[dict] = []
-    running: float | None = None
-    start_step = 0
-    spent = (0.0, 0.0)  # wall and CPU seconds of earlier calls that this one resumes
-    order: list[int] = []
+    scale = scene_scale(data.T_cam_world, params["means"].detach())
+    state = _fresh_state(params, cfg, scale, V)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.is_file():
-        state = torch.load(ckpt, map_location=dev, weights_only=False)
-        params = {k: v.detach().clone().requires_grad_(True) for k, v in state["params"].items()}
-        optimizers = _make_optimizers(params, cfg, scale)
-        for name, opt in optimizers.items():
-            opt.load_state_dict(state["optimizers"][name])
-        if pose_opt is not None:
-            pose_delta = state["pose_delta"].clone().requires_grad_(True)
-            pose_opt = torch.optim.Adam([pose_delta], lr=cfg.lr_pose)
-            pose_opt.load_state_dict(state["pose_opt"])
-        dstate = state["densify"]
-        gen.set_state(state["generator"])
-        if "bg_generator" in state:
-            bg_gen.set_state(state["bg_generator"])
-        curve, start_step, order = state["curve"], state["step"], state["order"]
-        running = state["running"]
-        spent = tuple(state.get("spent", (0.0, 0.0)))
-
+        state = _resume(state, ckpt, cfg, scale)
+    start_step = state.step
     t0, c0 = time.perf_counter(), time.process_time()
 
     def elapsed() -> tuple[float, float]:
-        return spent[0] + time.perf_counter() - t0, spent[1] + time.process_time() - c0
+        return state.spent[0] + time.perf_counter() - t0, state.spent[1] + time.process_time() - c0
 
-    def save(step: int) -> None:
-        state = {
-            "params": {k: v.detach() for k, v in params.items()},
-            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-            "pose_delta": pose_delta.detach(),
-            "pose_opt": pose_opt.state_dict() if pose_opt is not None else None,
-            "densify": dstate,
-            "generator": gen.get_state(),
-            "bg_generator": bg_gen.get_state(),
-            "curve": curve,
-            "step": step,
-            "order": order,
-            "running": running,
-            "spent": elapsed(),
-        }
-        with atomic_path(ckpt) as tmp:
-            torch.save(state, tmp)
-
-    decay = math.log(cfg.lr_means_final / cfg.lr_means) if cfg.lr_means > 0 else 0.0
     bar = tqdm(
         range(start_step + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False
     )
     for step in bar:
-        if "means" in optimizers:
-            frac = (step - 1) / max(cfg.iterations - 1, 1)
-            optimizers["means"].param_groups[0]["lr"] = (
-                cfg.lr_means * scale * math.exp(decay * frac)
-            )
-        if not order:
-            order = torch.randperm(V, generator=gen).tolist()
-        v = order.pop()
-        T = se3_exp(pose_delta[v : v + 1])[0] @ T0[v] if cfg.pose_refine else T0[v]
-        degree = min(max_degree, (step - 1) // max(cfg.sh_increase_every, 1))
         if cfg.random_background:
-            bg = torch.rand(bg.shape[0], generator=bg_gen, dtype=dt).to(dev)
-        out = render(params, T, K_all[v], W, H, sh_degree=degree, background=bg)
-        out.means2d.retain_grad()
-        loss = photometric_loss(
-            out.color,
-            images[v],
-            None if weights is None else weights[v],
-            cfg.ssim_lambda,
-        )
-        loss.backward()
-        if out.means2d.grad is not None:
-            strategy.accumulate(dstate, out.means2d.grad, out.radii, W, H)
-        for opt in optimizers.values():
-            opt.step()
-            opt.zero_grad(set_to_none=True)
-        if pose_opt is not None:
-            pose_opt.step()
-            pose_opt.zero_grad(set_to_none=True)
-        strategy.refine(params, optimizers, dstate, cfg.densify, step, cfg.iterations, scale, gen)
-        lv = float(loss.detach())
-        running = lv if running is None else 0.9 * running + 0.1 * lv
+            bg = torch.rand(bg.shape[0], generator=state.bg_gen, dtype=dt).to(dev)
+        out, loss, v = _step(state, data, step, cfg, scale, bg)
+        lv = float(loss)
+        state.running = lv if state.running is None else 0.9 * state.running + 0.1 * lv
         if step % cfg.log_every == 0 or step == cfg.iterations:
-            with torch.no_grad():
-                mask = None if weights is None else weights[v] > 0.5
-                p = psnr(out.color.detach().clamp(0, 1), images[v], mask)
-            curve.append(
-                {
-                    "step": step,
-                    "loss": round(running, 6),
-                    "psnr": round(p, 3),
-                    "gaussians": int(params["means"].shape[0]),
-                    "wall_s": round(elapsed()[0], 2),
-                }
+            point = _curve_point(state, data, out, v, step, elapsed()[0])
+            state.curve.append(point)
+            bar.set_postfix(
+                loss=f"{state.running:.4f}", psnr=f"{point['psnr']:.2f}", n=point["gaussians"]
             )
-            bar.set_postfix(loss=f"{running:.4f}", psnr=f"{p:.2f}", n=params["means"].shape[0])
-        if (
-            ckpt is not None
-            and cfg.checkpoint_every
-            and step % cfg.checkpoint_every == 0
-            and step < cfg.iterations
-        ):
-            save(step)
+        every = cfg.checkpoint_every
+        if ckpt is not None and every and step % every == 0 and step < cfg.iterations:
+            _save(state, ckpt, step, elapsed())
         if callback is not None:
-            callback(step, params)
+            callback(step, state.params)
     bar.close()
     if ckpt is not None:
-        save(cfg.iterations)
+        _save(state, ckpt, cfg.iterations, elapsed())
     with torch.no_grad():
-        T_final = (
-            torch.stack([se3_exp(pose_delta[i : i + 1])[0] @ T0[i] for i in range(V)])
-            if cfg.pose_refine
-            else T0
-        )
+        T0 = data.T_cam_world
+        T_final = torch.stack([_pose(state, T0, i, cfg) for i in range(V)]) if cfg.pose_refine else T0
     wall, cpu = elapsed()
     return TrainResult(
-        params={k: v.detach() for k, v in params.items()},
+        params={k: v.detach() for k, v in state.params.items()},
         T_cam_world=T_final.detach(),
-        curve=curve,
+        curve=state.curve,
         seconds=wall,
         cpu_seconds=cpu,
         resumed_from=start_step,

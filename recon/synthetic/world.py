@@ -520,14 +520,12 @@ def _shifted(pose: PoseFn, t_mid: float) -> PoseFn:
     return lambda t: pose(t - t_mid)
 
 
-def build_world(rng: np.random.Generator, cfg: Any) -> World:
-    """A random world for ``cfg`` (a SyntheticConfig); every random choice comes from ``rng``."""
-    W, H, N = cfg.width, cfg.height, cfg.num_frames
-    t_mid = (N - 1) / 2
-    taus = np.linspace(-t_mid - 0.5, t_mid + 0.5, 2 * N + 2)
+def _draw_room_and_start(rng: np.random.Generator, cfg: Any) -> tuple[tuple, np.ndarray, tuple]:
+    """The room (half width, height, front, back), the intrinsics K and the camera's first
+    position and angles (yaw, pitch, roll)."""
+    W, H = cfg.width, cfg.height
     X, Hr = rng.uniform(3, 20), rng.uniform(3, 12)
     Zb, Zf = _log_uniform(rng, 5, 60), rng.uniform(3, 20)
-    room = (X, Hr, Zb, Zf)
     f = _log_uniform(rng, *cfg.focal_range) * W
     K = np.array(
         [
@@ -543,7 +541,12 @@ def build_world(rng: np.random.Generator, cfg: Any) -> World:
             -rng.uniform(0, 0.3) * Zf,
         ]
     )
-    yaw, pitch, roll = rng.uniform(-0.4, 0.4), rng.uniform(-0.1, 0.45), rng.uniform(-0.08, 0.08)
+    angles = (rng.uniform(-0.4, 0.4), rng.uniform(-0.1, 0.45), rng.uniform(-0.08, 0.08))
+    return (X, Hr, Zb, Zf), K, (c0, angles)
+
+
+def _draw_motion_and_count(rng: np.random.Generator, cfg: Any) -> tuple[str, int]:
+    """The camera motion (drawn when 'random') and the number of moving objects, checked."""
     motion = cfg.camera_motion
     if motion == "random":
         motion = CAMERA_MOTIONS[int(rng.integers(len(CAMERA_MOTIONS)))]
@@ -562,27 +565,44 @@ def build_world(rng: np.random.Generator, cfg: Any) -> World:
         raise ValueError(
             "camera_motion='follow' needs num_objects >= 1 (the camera follows object 0)"
         )
+    return motion, n_obj
 
+
+def _room_box(
+    rng: np.random.Generator, cfg: Any, room: tuple, K: np.ndarray, T0: np.ndarray, c0: np.ndarray
+) -> tuple[Primitive, float]:
+    """The room as a box seen from inside, its faces textured for their viewing distance, and
+    the reference depth (0.7 x the median depth of the first view)."""
+    X, Hr, Zb, Zf = room
+    f = float(K[0, 0])  # a Python float, as drawn: NumPy scalars would promote float32 math
     half_room = np.array([X, Hr / 2, (Zb + Zf) / 2])
     room_pose = _static(np.diag(half_room), [0, -Hr / 2, (Zb - Zf) / 2])
-    T0 = T_from(look_rotation(direction(yaw, pitch), roll), c0)
-    centre, rays, _ = _coarse_rays(K, T0, W, H)
+    centre, rays, _ = _coarse_rays(K, T0, cfg.width, cfg.height)
     z_room, _ = cast([Primitive(BOX, room_pose, (), half_room, inside=True)], 0.0, centre, rays)
     z_ref = float(np.median(z_room)) * 0.7
     # faces: left, right, ceiling, floor, behind, ahead; texel size from their viewing distance
     distances = [X + c0[0], X - c0[0], Hr + c0[1], z_ref, Zf + c0[2], Zb - c0[2]]
-    static = [
-        Primitive(
-            BOX,
-            room_pose,
-            tuple(_material(rng, max(dist, 0.5 * z_ref) / f, cfg.photo_prob) for dist in distances),
-            half_room,
-            inside=True,
-        )
-    ]
+    materials = tuple(
+        _material(rng, max(dist, 0.5 * z_ref) / f, cfg.photo_prob) for dist in distances
+    )
+    return Primitive(BOX, room_pose, materials, half_room, inside=True), z_ref
+
+
+def build_world(rng: np.random.Generator, cfg: Any) -> World:
+    """A random world for ``cfg`` (a SyntheticConfig); every random choice comes from ``rng``."""
+    W, N = cfg.width, cfg.num_frames
+    t_mid = (N - 1) / 2
+    taus = np.linspace(-t_mid - 0.5, t_mid + 0.5, 2 * N + 2)
+    room, K, (c0, (yaw, pitch, roll)) = _draw_room_and_start(rng, cfg)
+    f = float(K[0, 0])  # a Python float, as drawn: NumPy scalars would promote float32 math
+    motion, n_obj = _draw_motion_and_count(rng, cfg)
+    T0 = T_from(look_rotation(direction(yaw, pitch), roll), c0)
+    box, z_ref = _room_box(rng, cfg, room, K, T0, c0)
+    static = [box]
     cam_speed = _log_uniform(rng, *cfg.camera_speed_range)
     jitter = 1.0 if rng.random() < cfg.jitter_prob else 0.0
 
+    # a camera path that stays inside the room (slower each try)
     objects: list[MovingObject] = []
     dyn: list[Primitive] = []
     for _ in range(8):
@@ -593,19 +613,9 @@ def build_world(rng: np.random.Generator, cfg: Any) -> World:
                 continue
             objects, dyn = [placed[0]], list(placed[1])
             follow = placed[0].root
+        follow_fn = None if follow is None else (lambda tau, r=follow: r(tau)[1])
         camera, cam_info = _camera_path(
-            motion,
-            rng,
-            c0,
-            yaw,
-            pitch,
-            roll,
-            cam_speed,
-            f,
-            W,
-            z_ref,
-            None if follow is None else (lambda tau, r=follow: r(tau)[1]),
-            jitter,
+            motion, rng, c0, yaw, pitch, roll, cam_speed, f, W, z_ref, follow_fn, jitter
         )
         if all(_inside(np.linalg.inv(camera(tau))[:3, 3], room, 0.3) for tau in taus):
             break
@@ -628,6 +638,7 @@ def build_world(rng: np.random.Generator, cfg: Any) -> World:
     for o in objects:
         o.root = _shifted(o.root, t_mid)
     light = np.array([rng.uniform(-1, 1), -rng.uniform(0.5, 1.5), rng.uniform(-1, 1)])
+    X, Hr, Zb, Zf = room
     info = {
         "camera": {**cam_info, "motion": motion, "focal_over_width": f / W, "speed_px": cam_speed},
         "room": {"half_width": X, "height": Hr, "front": Zb, "back": Zf},

@@ -320,71 +320,86 @@ def _load_thumbnails(
     return out
 
 
+def _resolve_input(path: Path) -> tuple[Path, Path, str]:
+    """(root, the PLY file, the scene's name) of an output folder or a bare ``.ply``."""
+    if path.is_file() and path.suffix.lower() == ".ply":
+        return path, path, path.stem
+    if path.is_dir():
+        ply_path = path / "gaussians.ply"
+        if not ply_path.is_file():
+            raise ViewerInputError(
+                f"{ply_path} does not exist: pass an output folder of apps/reconstruct.py that "
+                "finished the splatting stage, or a .ply file"
+            )
+        _inside(path, ply_path)
+        return path, ply_path, path.resolve().name
+    if path.exists():
+        raise ViewerInputError(f"{path} is neither an output folder nor a .ply file")
+    raise ViewerInputError(
+        f"{path} does not exist: pass an output folder of apps/reconstruct.py or a .ply file"
+    )
+
+
+@dataclass
+class _FolderExtras:
+    """What an output folder holds besides the Gaussians."""
+
+    cameras: Cameras | None = None
+    points: np.ndarray | None = None  # [P, 3]
+    point_colors: np.ndarray | None = None  # [P, 3] uint8
+    metrics: dict | None = None
+
+
+def _read_folder_extras(root: Path, notes: list[str]) -> _FolderExtras:
+    """Cameras, SfM points and metrics of an output folder, each optional (``notes`` says what
+    is missing); unreadable files are errors that name them."""
+    out = _FolderExtras()
+    cam_path = root / "cameras.json"
+    if cam_path.is_file():
+        try:
+            out.cameras = Cameras.load(_inside(root, cam_path))
+        except (FileNotFoundError, ValueError) as e:
+            raise ViewerInputError(f"{e}; delete {cam_path} and rerun the reconstruction") from e
+        if len(out.cameras) == 0:
+            notes.append(f"{cam_path} lists no cameras")
+            out.cameras = None
+    else:
+        notes.append("no cameras.json: no camera frustums")
+    pts_path = root / "colmap" / "sparse" / "0" / "points3D.txt"
+    if pts_path.is_file():
+        out.points, out.point_colors = read_points3d_txt(_inside(root, pts_path))
+    else:
+        notes.append("no colmap/sparse/0/points3D.txt: no SfM points")
+    met_path = root / "metrics.json"
+    if met_path.is_file():
+        try:
+            out.metrics = read_json(_inside(root, met_path))
+        except ValueError as e:
+            raise ViewerInputError(str(e)) from e
+        if not isinstance(out.metrics, dict):
+            raise ViewerInputError(
+                f"{met_path} must hold a JSON object, got {type(out.metrics).__name__}"
+            )
+    return out
+
+
 def load_viewer_scene(path: str | Path, config: ViewerConfig | None = None) -> ViewerScene:
     """Read an output folder of ``reconstruct.py`` (or a bare INRIA 3DGS ``.ply``) for viewing."""
     config = config or ViewerConfig()
     path = Path(path)
     notes: list[str] = []
-    if path.is_file() and path.suffix.lower() == ".ply":
-        root, ply_path, name = path, path, path.stem
-    elif path.is_dir():
-        root, ply_path = path, path / "gaussians.ply"
-        if not ply_path.is_file():
-            raise ViewerInputError(
-                f"{ply_path} does not exist: pass an output folder of apps/reconstruct.py that finished "
-                "the splatting stage, or a .ply file"
-            )
-        _inside(root, ply_path)
-        name = path.resolve().name
-    elif path.exists():
-        raise ViewerInputError(f"{path} is neither an output folder nor a .ply file")
-    else:
-        raise ViewerInputError(
-            f"{path} does not exist: pass an output folder of apps/reconstruct.py or a .ply file"
-        )
-
+    root, ply_path, name = _resolve_input(path)
     params, has_staticness = _load_gaussians(ply_path)
     if len(params["means"]) == 0:
         raise ViewerInputError(f"{ply_path} holds no Gaussians; rerun the splatting stage")
     if not has_staticness:
         notes.append("the PLY has no staticness: every Gaussian is shown as static")
-
-    cameras = None
-    metrics = None
-    points = point_colors = None
-    num_points = 0
-    if root.is_dir():
-        cam_path = root / "cameras.json"
-        if cam_path.is_file():
-            try:
-                cameras = Cameras.load(_inside(root, cam_path))
-            except (FileNotFoundError, ValueError) as e:
-                raise ViewerInputError(
-                    f"{e}; delete {cam_path} and rerun the reconstruction"
-                ) from e
-            if len(cameras) == 0:
-                notes.append(f"{cam_path} lists no cameras")
-                cameras = None
-        else:
-            notes.append("no cameras.json: no camera frustums")
-        pts_path = root / "colmap" / "sparse" / "0" / "points3D.txt"
-        if pts_path.is_file():
-            points, point_colors = read_points3d_txt(_inside(root, pts_path))
-            num_points = len(points)
-        else:
-            notes.append("no colmap/sparse/0/points3D.txt: no SfM points")
-        met_path = root / "metrics.json"
-        if met_path.is_file():
-            try:
-                metrics = read_json(_inside(root, met_path))
-            except ValueError as e:
-                raise ViewerInputError(str(e)) from e
-            if not isinstance(metrics, dict):
-                raise ViewerInputError(
-                    f"{met_path} must hold a JSON object, got {type(metrics).__name__}"
-                )
-            if isinstance(metrics.get("scene"), str) and Path(metrics["scene"]).name:
-                name = Path(metrics["scene"]).name  # the pipeline records the scene's path
+    extras = _read_folder_extras(root, notes) if root.is_dir() else _FolderExtras()
+    cameras, points, point_colors = extras.cameras, extras.points, extras.point_colors
+    num_points = 0 if points is None else len(points)
+    scene = extras.metrics.get("scene") if extras.metrics else None
+    if isinstance(scene, str) and Path(scene).name:
+        name = Path(scene).name  # the pipeline records the scene's path
 
     means = params["means"].detach().cpu().numpy()
     _, radius = scene_extent(means[_finite_rows(means)])
@@ -418,11 +433,8 @@ def load_viewer_scene(path: str | Path, config: ViewerConfig | None = None) -> V
 
     if points is not None:
         if len(points) > config.max_points:
-            sel = np.sort(
-                np.random.default_rng(config.seed).choice(
-                    len(points), config.max_points, replace=False
-                )
-            )
+            rng = np.random.default_rng(config.seed)
+            sel = np.sort(rng.choice(len(points), config.max_points, replace=False))
             points, point_colors = points[sel], point_colors[sel]
         points = (points * scale).astype(np.float32)
 
@@ -439,7 +451,7 @@ def load_viewer_scene(path: str | Path, config: ViewerConfig | None = None) -> V
         points=points,
         point_colors=point_colors,
         num_points_in_file=num_points,
-        metrics=metrics,
+        metrics=extras.metrics,
         notes=notes,
     )
 
