@@ -38,6 +38,7 @@ from segmentation.training import (
     evaluate,
     load_windows,
     pixel_validation,
+    provenance,
     train_segmenter,
 )
 
@@ -89,8 +90,15 @@ def main() -> None:
         "wall_s": time.time() - wall0,
         "threads": cfg.threads,
         "workers": cfg.workers,
+        "trained_with": provenance(),
     }
-    save_classifier(out, model, cfg.features, {"train_config": to_dict(cfg), "validation_tracks": final, "validation_pixels": pixels})
+    payload = {
+        "train_config": to_dict(cfg),
+        "validation_tracks": final,
+        "validation_pixels": pixels,
+        "trained_with": info["trained_with"],
+    }
+    save_classifier(out, model, cfg.features, payload)
     save_config(cfg, out.with_suffix(".yaml"))
     atomic_write_json(out.with_suffix(".json"), info)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
@@ -117,7 +125,7 @@ def validate_only(cfg: SegmenterTrainConfig, out: Path, progress: bool) -> None:
     model, features, payload_info = load_classifier(out)
     val_windows = load_windows(build_cache(cfg, "val", progress=progress))
     final, pixels = validation_figures(model, cfg, val_windows, progress)
-    figures = {"validation_tracks": final, "validation_pixels": pixels}
+    figures = {"validation_tracks": final, "validation_pixels": pixels, "validated_with": provenance()}
     summary = out.with_suffix(".json")
     info = read_json(summary) if summary.is_file() else {}
     save_classifier(out, model, features, {**payload_info, **figures})

@@ -15,12 +15,17 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
+import numpy as np
+import torch
+
 from common.atomic import atomic_write_json, read_json
 from common.config import to_dict
 from recon.evaluate import camera_errors
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
-from stillsplat.pipeline import PipelineConfig, run_pipeline, static_truth_metrics
+from splatting.losses import psnr, ssim
+from stillsplat.pipeline import PipelineConfig, read_images, resize_stack, run_pipeline
 
 
 @dataclass
@@ -97,3 +102,33 @@ def run_demo(
     }
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def static_truth_metrics(
+    out: Path, static_frames: np.ndarray, never_seen: np.ndarray | None = None
+) -> dict:
+    """PSNR/SSIM of OUT's renders against the true static-only views (known for synthetic scenes).
+
+    never_seen: optional [N, H, W] bool, the background pixels that no frame shows
+    (``SyntheticClip.never_seen``). With it, ``static_psnr_vs_truth_seen`` is the PSNR over the
+    other pixels (mean over frames), and ``never_seen_fraction`` their share of all pixels: what
+    part of the gap to the truth no reconstruction from the clip could close.
+    """
+    scene = read_json(out / "scene.json")
+    n = len(scene["names"])
+    renders = read_images(out / "renders", n, ".png")
+    H, W = renders.shape[1:3]
+    truth = resize_stack(static_frames, W, H, cv2.INTER_AREA)
+    r = torch.from_numpy(renders).float() / 255.0
+    t = torch.from_numpy(truth).float() / 255.0
+    result = {
+        "static_psnr_vs_truth": round(float(np.mean([psnr(a, b) for a, b in zip(r, t)])), 3),
+        "static_ssim_vs_truth": round(float(np.mean([float(ssim(a, b)) for a, b in zip(r, t)])), 4),
+    }
+    if never_seen is not None:
+        hidden = resize_stack(never_seen.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0
+        seen = torch.from_numpy(~hidden)
+        values = [psnr(a, b, m) for a, b, m in zip(r, t, seen) if bool(m.any())]
+        result["static_psnr_vs_truth_seen"] = round(float(np.mean(values)), 3)
+        result["never_seen_fraction"] = round(float(hidden.mean()), 4)
+    return result

@@ -47,7 +47,7 @@ from segmentation.masks import SegmentationConfig, segment_video, weights_digest
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
-from splatting.losses import psnr, ssim
+from splatting.losses import psnr
 from splatting.trainer import TrainConfig, TrainViews, render_views, train
 from stillsplat.stages import StageRunner, fingerprint
 
@@ -96,7 +96,7 @@ def _write_frames(folder: Path, images: np.ndarray, ext: str) -> None:
             atomic_write_image(tmp / f"{i:05d}{ext}", img)
 
 
-def _read_images(folder: Path, n: int, ext: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+def read_images(folder: Path, n: int, ext: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     out = []
     for i in range(n):
         path = folder / f"{i:05d}{ext}"
@@ -107,7 +107,7 @@ def _read_images(folder: Path, n: int, ext: str, flags: int = cv2.IMREAD_COLOR) 
     return np.stack(out)
 
 
-def _resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.ndarray:
+def resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.ndarray:
     if a.shape[2] == width and a.shape[1] == height:
         return a
     return np.stack([cv2.resize(x, (width, height), interpolation=interp) for x in a])
@@ -404,14 +404,14 @@ class Pipeline:
             torch.manual_seed(seed)
             W, H = self._train_size(video)
             cams = cameras.scaled(W, H)
-            frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA)
+            frames = resize_stack(video.frames, W, H, cv2.INTER_AREA)
             dyn = dilate_masks(
-                _resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0,
+                resize_stack(masks.final.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0,
                 sc.mask_dilate_px,
             )
             static = (~dyn).astype(np.float32)
-            dep = _resize_stack(depth.depth, W, H, cv2.INTER_NEAREST)
-            conf = _resize_stack(depth.confidence, W, H, cv2.INTER_NEAREST)
+            dep = resize_stack(depth.depth, W, H, cv2.INTER_NEAREST)
+            conf = resize_stack(depth.confidence, W, H, cv2.INTER_NEAREST)
             extra = None
             sparse_kept = 0
             if sc.use_sparse_points and len(points.xyz):
@@ -505,8 +505,8 @@ class Pipeline:
         """metrics.json: stage timings, training curve, camera path, quality figures."""
         n = len(video)
         W, H = self._train_size_from(cameras)
-        renders = _read_images(self.out / "renders", n, ".png").astype(np.float32) / 255.0
-        frames = _resize_stack(video.frames, W, H, cv2.INTER_AREA).astype(np.float32) / 255.0
+        renders = read_images(self.out / "renders", n, ".png").astype(np.float32) / 255.0
+        frames = resize_stack(video.frames, W, H, cv2.INTER_AREA).astype(np.float32) / 255.0
         metrics: dict[str, Any] = {
             "scene": str(self.scene_path),
             "frames": n,
@@ -529,7 +529,7 @@ class Pipeline:
         }
         # photometric agreement with the input on static pixels (GT-static when known)
         static_src = video.gt_masks if video.gt_masks is not None else masks.final
-        static = ~(_resize_stack(static_src.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
+        static = ~(resize_stack(static_src.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
         t_r, t_f, t_m = (torch.from_numpy(x) for x in (renders, frames, static))
         metrics["psnr_static_vs_input"] = round(
             float(np.nanmean([psnr(r, f, m) for r, f, m in zip(t_r, t_f, t_m)])), 3
@@ -557,33 +557,3 @@ class Pipeline:
 
 def run_pipeline(scene: str | Path, out: str | Path, cfg: PipelineConfig, **kw) -> dict:
     return Pipeline(Path(scene), Path(out), cfg, **kw).run()
-
-
-def static_truth_metrics(
-    out: Path, static_frames: np.ndarray, never_seen: np.ndarray | None = None
-) -> dict:
-    """PSNR/SSIM of OUT's renders against the true static-only views (known for synthetic scenes).
-
-    never_seen: optional [N, H, W] bool, the background pixels that no frame shows
-    (``SyntheticClip.never_seen``). With it, ``static_psnr_vs_truth_seen`` is the PSNR over the
-    other pixels (mean over frames), and ``never_seen_fraction`` their share of all pixels: what
-    part of the gap to the truth no reconstruction from the clip could close.
-    """
-    scene = read_json(out / "scene.json")
-    n = len(scene["names"])
-    renders = _read_images(out / "renders", n, ".png")
-    H, W = renders.shape[1:3]
-    truth = _resize_stack(static_frames, W, H, cv2.INTER_AREA)
-    r = torch.from_numpy(renders).float() / 255.0
-    t = torch.from_numpy(truth).float() / 255.0
-    result = {
-        "static_psnr_vs_truth": round(float(np.mean([psnr(a, b) for a, b in zip(r, t)])), 3),
-        "static_ssim_vs_truth": round(float(np.mean([float(ssim(a, b)) for a, b in zip(r, t)])), 4),
-    }
-    if never_seen is not None:
-        hidden = _resize_stack(never_seen.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0
-        seen = torch.from_numpy(~hidden)
-        values = [psnr(a, b, m) for a, b, m in zip(r, t, seen) if bool(m.any())]
-        result["static_psnr_vs_truth_seen"] = round(float(np.mean(values)), 3)
-        result["never_seen_fraction"] = round(float(hidden.mean()), 4)
-    return result

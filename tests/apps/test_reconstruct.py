@@ -7,7 +7,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
+import torch
 import yaml
+
+from recon.evaluate import camera_errors
+from recon.types import Cameras
+from splatting.losses import psnr
 
 REPO = Path(__file__).resolve().parents[2]
 APP = REPO / "apps" / "reconstruct.py"
@@ -42,16 +48,27 @@ def test_demo_small(tmp_path):
     res = run(*TINY_DEMO, "--out", out)
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    assert 0 < metrics["static_psnr_vs_truth"] < 99 and 0 < metrics["static_ssim_vs_truth"] <= 1
-    assert 0 <= metrics["never_seen_fraction"] < 1 and 0 < metrics["static_psnr_vs_truth_seen"] < 99
+    # the truth metrics are those of the files: renders against the generator's static views,
+    # estimated against true cameras
+    renders = [cv2.imread(str(p))[..., ::-1] for p in sorted((out / "renders").glob("*.png"))]
+    truth = [cv2.imread(str(p))[..., ::-1] for p in sorted((out / "input/gt/static").glob("*.png"))]
+    assert len(renders) == len(truth) == 6
+    h, w = renders[0].shape[:2]
+    psnrs = [
+        psnr(
+            torch.from_numpy(r.copy()).float() / 255,
+            torch.from_numpy(cv2.resize(t, (w, h), interpolation=cv2.INTER_AREA)).float() / 255,
+        )
+        for r, t in zip(renders, truth)
+    ]
+    assert metrics["static_psnr_vs_truth"] == pytest.approx(np.mean(psnrs), abs=2e-3)
+    assert metrics["static_psnr_vs_truth_seen"] >= metrics["static_psnr_vs_truth"] - 1e-3
+    assert 0 < metrics["never_seen_fraction"] < 0.5
+    errors = camera_errors(Cameras.load(out / "cameras.json"), Cameras.load(out / "input/gt/cameras.json"))
+    for k in ("rot_err_deg_median", "rot_err_deg_max", "focal_err_rel"):
+        assert metrics["cameras_vs_truth"][k] == pytest.approx(errors[k], abs=1e-4), k
     assert all(o["speed_px"] > 0 for o in metrics["demo"]["objects"])
-    fits = [o["static_fit_px"] for o in metrics["demo"]["objects"]]
-    assert all(f is None or f >= 0 for f in fits)
-    assert "mask_metrics" in metrics
-    cam_err = metrics["cameras_vs_truth"]
-    assert 0 <= cam_err["rot_err_deg_median"] <= cam_err["rot_err_deg_max"] < 180
-    assert 0 <= cam_err["focal_err_rel"] < 10
-    assert len(list((out / "renders").glob("*.png"))) == 6
+    assert set(metrics["mask_metrics"]) == {"refined", "coarse"}
     saved = yaml.safe_load((out / "config.yaml").read_text())
     assert saved["demo"]["num_frames"] == 6 and saved["scene"]["width"] == 128
 

@@ -1,4 +1,5 @@
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -31,10 +32,13 @@ def test_bad_input_errors():
 
 
 class _FixedBackend:
-    def __init__(self, n_out=None):
-        self.n_out = n_out
+    def __init__(self, n_out=None, busy_s=0.0):
+        self.n_out, self.busy_s = n_out, busy_s
 
     def estimate(self, video, cfg, *, masks, workdir, progress):
+        t0 = time.process_time()
+        while time.process_time() - t0 < self.busy_s:  # a backend that works for a while
+            pass
         n = self.n_out or len(video)
         K = np.tile(np.array([[40.0, 0, 24], [0, 40, 16], [0, 0, 1]]), (n, 1, 1))
         return Cameras(
@@ -43,13 +47,13 @@ class _FixedBackend:
 
 
 def test_pluggable_backend():
-    register_backend("test-fixed", _FixedBackend)
+    register_backend("test-fixed", lambda: _FixedBackend(busy_s=0.05))
     cams, pts = estimate_cameras(_video(), CameraConfig(backend="test-fixed"))
     assert cams.names == ["0.png", "1.png", "2.png", "3.png"] and len(pts) == 0
     assert (
         cams.info["backend"] == "test-fixed"
         and cams.info["masks_used"] is False
-        and cams.info["cpu_s"] >= 0
+        and cams.info["cpu_s"] >= 0.05  # the backend's work is counted
     )
     register_backend("test-short", lambda: _FixedBackend(n_out=2))
     with pytest.raises(RuntimeError, match="returned 2 cameras"):

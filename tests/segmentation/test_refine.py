@@ -182,3 +182,68 @@ def test_sam2_backend_runs_when_configured():
     seg.set_image(img)
     m = seg.query_point((20.5, 20.5))
     assert m.shape == gt.shape and m[gt].any()
+
+
+class _StubPredictor:
+    """Stands in for sam2's SAM2ImagePredictor: three candidate masks per point prompt, the
+    colour region under the point scored highest, an empty one and the whole image below it."""
+
+    calls: list = []
+
+    def __init__(self, model):
+        self.model = model
+        self.image = None
+
+    def set_image(self, image):
+        self.image = np.asarray(image)
+
+    def predict(self, *, point_coords, point_labels, multimask_output):
+        _StubPredictor.calls.append((point_coords.copy(), point_labels.copy(), multimask_output))
+        x, y = point_coords[0]
+        colour = self.image[int(y), int(x)].astype(int)
+        region = (np.abs(self.image.astype(int) - colour).sum(-1) < 60).astype(np.float32)
+        masks = np.stack([np.zeros_like(region), region, np.ones_like(region)])
+        return masks, np.array([0.1, 0.9, 0.5], np.float32), None
+
+
+@pytest.fixture
+def stub_sam2(monkeypatch):
+    """A stand-in ``sam2`` package: build_sam2 records its arguments, the predictor is the stub."""
+    import sys
+    import types
+
+    built = []
+    pkg = types.ModuleType("sam2")
+    build = types.ModuleType("sam2.build_sam")
+    build.build_sam2 = lambda config, checkpoint, device=None: built.append((config, checkpoint, device)) or "model"
+    pred = types.ModuleType("sam2.sam2_image_predictor")
+    pred.SAM2ImagePredictor = _StubPredictor
+    for name, module in (("sam2", pkg), ("sam2.build_sam", build), ("sam2.sam2_image_predictor", pred)):
+        monkeypatch.setitem(sys.modules, name, module)
+    _StubPredictor.calls = []
+    return built
+
+
+def test_sam2_backend_with_a_stub_predictor(stub_sam2, tmp_path):
+    ckpt = tmp_path / "sam2.pt"
+    ckpt.write_bytes(b"weights")
+    cfg = RefineConfig(backend="sam2", sam2_checkpoint=str(ckpt), sam2_config="cfg.yaml")
+    assert sam2_available(cfg)
+    seg = build_segmenter(cfg)
+    assert isinstance(seg, Sam2Segmenter) and isinstance(seg, PromptSegmenter)
+    assert stub_sam2 == [("cfg.yaml", str(ckpt), "cpu")]
+    img, gt = _two_blobs_image()
+    seg.set_image(img)
+    # the point goes over in pixels, as a positive prompt, asking for three candidates; the
+    # highest-scoring one comes back
+    red = seg.query_point((20.5, 15.5))
+    coords, labels, multi = _StubPredictor.calls[-1]
+    assert coords.dtype == np.float32 and coords.tolist() == [[20.5, 15.5]]
+    assert labels.tolist() == [1] and multi is True
+    assert red.dtype == bool and np.array_equal(red, gt & (np.arange(90) < 40)[None, :])
+    # Algorithm 1 through it: a coarse mask on 40% of the red object (beta = 0.3) grows to all of
+    # it, the blue object (not in the coarse mask) stays out
+    coarse = np.zeros((1, 60, 90), bool)
+    coarse[0, 10:30, 10:20] = True
+    out = refine_masks(img[None], coarse, seg, RefineConfig(backend="sam2"))
+    assert np.array_equal(out[0], red)

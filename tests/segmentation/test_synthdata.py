@@ -32,7 +32,7 @@ def test_noise_models(scene):
     assert np.allclose(noisy.xy[5], tracks.xy[5])  # the reference frame is exact
     err = np.linalg.norm(noisy.xy - tracks.xy, axis=-1)[tracks.visible]
     assert 0.1 < np.median(err) < 3.0
-    assert noisy.visible[5].all() == tracks.visible[5].all() and noisy.visible.sum() < tracks.visible.sum()
+    assert np.array_equal(noisy.visible[5], tracks.visible[5]) and noisy.visible.sum() < tracks.visible.sum()
 
     pert = perturb_cameras(cams, rng, 0.5, 0.1)
     assert not np.allclose(pert.K, cams.K) and pert.info["perturbed"]

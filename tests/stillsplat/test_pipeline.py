@@ -16,6 +16,7 @@ import yaml
 from common.config import load_config
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
+from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply
 from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
 
@@ -70,7 +71,12 @@ def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
     scene = tiny_clip(tmp_path, num_objects=1, camera_motion="sideways")
     metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
     check_outputs(tmp_path / "out", 6)
-    assert "mask_metrics" in metrics and 0 <= metrics["mask_metrics"]["refined"]["iou"] <= 100
+    # the mask metrics are those of the written masks against the scene's own
+    pred = np.stack([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0 for p in sorted((tmp_path / "out" / "masks").glob("*.png"))])
+    truth = np.stack([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0 for p in sorted((scene / "masks").glob("*.png"))])
+    expected = sequence_metrics(pred, truth)
+    for k, v in expected.items():
+        assert metrics["mask_metrics"]["refined"][k] == pytest.approx(v), k
     # the saved configuration holds what the stages depend on: no run flags, no demo scene
     saved = yaml.safe_load((tmp_path / "out" / "config.yaml").read_text())
     assert "demo" not in saved and "progress" not in saved["segmentation"]

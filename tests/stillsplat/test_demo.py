@@ -5,7 +5,7 @@ import json
 import cv2
 import numpy as np
 
-from stillsplat.pipeline import static_truth_metrics
+from stillsplat.demo import static_truth_metrics
 
 
 def test_never_seen_pixels_are_left_out_of_the_seen_psnr(tmp_path):

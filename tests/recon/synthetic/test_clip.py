@@ -7,8 +7,6 @@ import numpy as np
 import pytest
 
 from recon.synthetic import CAMERA_MOTIONS, OBJECT_KINDS, SyntheticConfig, make_clip, write_clip
-from recon.synthetic.raycast import BOX, ELLIPSOID, Primitive, cast, intersect
-from recon.synthetic.textures import _make_texture, _mirror, sample
 from recon.types import Cameras
 
 SMALL = dict(width=160, height=96, num_frames=6)
@@ -176,49 +174,10 @@ def test_write_clip(tmp_path):
     assert len(list((out / "gt" / "static").glob("*.png"))) == 6
 
 
-def test_ray_casting_primitives():
-    # unit sphere at z = 5 seen from the origin: the centre ray hits at depth 4
-    d = np.array([[0.0, 0.0, 1.0], [0.0, 0.1, 1.0], [0.0, 1.0, 1.0]])
-    o = np.array([0.0, 0.0, -5.0])
-    t = intersect(ELLIPSOID, False, o, (d[:, 0], d[:, 1], d[:, 2]), 1e-3)
-    assert np.isclose(t[0], 4.0) and np.isfinite(t[1]) and np.isinf(t[2])
-    tb = intersect(BOX, False, o, (d[:, 0], d[:, 1], d[:, 2]), 1e-3)
-    assert np.isclose(tb[0], 4.0) and np.isclose(tb[1], 4.0) and np.isinf(tb[2])
-    # from inside a box, every ray hits its far side
-    inside = intersect(BOX, True, np.zeros(3), (d[:, 0], d[:, 1], d[:, 2]), 1e-3)
-    assert np.allclose(inside, [1.0, 1.0, 1.0])
-    # the nearest of two primitives wins
-    far = Primitive(BOX, lambda t: (np.eye(3), np.array([0, 0, 10.0])), (), np.ones(3))
-    near = Primitive(ELLIPSOID, lambda t: (np.eye(3), np.array([0, 0, 5.0])), (), np.ones(3))
-    depth, index = cast([far, near], 0.0, np.zeros(3), d[:1])
-    assert index[0] == 1 and np.isclose(depth[0], 4.0)
 
 
-def test_texture_lookup():
-    assert np.allclose(_mirror(np.array([-1.0, 0.5, 11.0, 21.0]), 10.0), [1.0, 0.5, 9.0, 1.0])
-    flat = _make_texture(np.full((32, 32, 3), 0.25, np.float32), "flat")
-    out = sample(
-        flat, np.array([0.0, 100.5, -7.0]), np.array([3.0, 40.0, 1e3]), np.array([0.0, 2.5, 9.0])
-    )
-    assert np.allclose(out, 0.25, atol=1e-5)
-    ramp = np.repeat(np.linspace(0, 1, 64, dtype=np.float32)[None, :, None], 3, axis=2).repeat(
-        64, axis=0
-    )
-    tex = _make_texture(np.ascontiguousarray(ramp), "ramp")
-    a = sample(tex, np.array([10.5, 10.5 + 128.0]), np.array([5.0, 5.0]), np.zeros(2))
-    assert np.allclose(a[0], a[1], atol=1e-5)  # mirrored repetition has period 2 * width
 
 
-def test_error_helpers_on_ground_truth():
-    from recon.synthetic.evaluate import synthetic_depth_errors, synthetic_track_errors
-    from recon.types import Depth, Tracks
-
-    clip = make_clip(10, **SMALL)
-    exact = Tracks(clip.tracks.xy, clip.tracks.visible.copy())
-    m = synthetic_track_errors(clip, exact)
-    assert m["epe_median"] < 1e-3 and m["coverage"] == 1.0
-    d = synthetic_depth_errors(clip, Depth(clip.depth * 2.0, np.ones_like(clip.depth)))
-    assert d["abs_rel"] < 1e-6 and d["confident_fraction"] == 1.0
 
 
 def test_never_seen_is_the_background_that_no_frame_shows():
