@@ -1,13 +1,11 @@
 """Throwaway math on torch's CPU worker threads before the real work.
 
-On a loaded 2-core host, the first vectorised op that a process hands to torch's intra-op worker
-thread has been seen now and then to return values up to about 4e-5 off (relative) in that
-thread's share of the tensor; the main thread's share was right. With ``torch.log`` on 5,778
-floats as the first op of a fresh process this showed in 6 of about 1,430 processes under load;
-with the same call, or ``torch.exp`` on other data, made once before it, in none of about 1,050.
-A result that depends on it (the initial Gaussians, a learning rate scaled by the scene size)
-then differs between two runs of the same command. ``warm_up`` makes those first calls on data
-that is thrown away, once per process and thread count.
+The first vectorised op that a process hands to torch's intra-op worker thread can return values
+up to about 4e-5 off (relative) in that thread's share of the tensor on a loaded host (rarely; the
+main thread's share is right; docs/performance.md). A result that depends on it (the initial
+Gaussians, a learning rate scaled by the scene size) would then differ between two runs of the
+same command. ``warm_up`` makes those first calls on data that is thrown away, once per process
+and thread count.
 """
 
 from __future__ import annotations

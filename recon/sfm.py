@@ -114,14 +114,12 @@ class CameraConfig:
     mask_dilate_px: int = 3  # grow dynamic masks by this much before masking features
     incremental_seeds: int = 2  # incremental mapping attempts (different random seeds)
     # COLMAP paths tried again on the dense tracks (when given) if no SIFT path passes and none
-    # failed only the point count, before the rotation-only fallback; () = never. Each takes
-    # 14-71 CPU-s on 24 frames of 320x180 (demo seeds 4 and 6)
+    # failed only the point count, before the rotation-only fallback; () = never
     track_paths: tuple[str, ...] = ("fixed_focal",)
     track_keypoints: int = 3000  # tracks (seen in 3+ frames) drawn as keypoints for those paths
     # a track path's model must also explain the tracks nearly as well as fundamental matrices
-    # fitted to them: a share of the tracks (track_support) at most this much lower. On random
-    # clips with half the pixels moving, models that passed the other checks with rotations
-    # 20 deg off fell 0.6-0.7 short; demo seeds 4 and 6, 0.05 and 0.09
+    # fitted to them: a share of the tracks (track_support) at most this much lower (a model of a
+    # moving object that covers much of the image passes the other checks; docs/cameras.md)
     track_path_max_gap: float = 0.2
     seed: int = 0
     num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
@@ -397,8 +395,8 @@ class _PathSearch:
             if colmap_paths:
                 self._features()
             result = self._try_paths(colmap_paths, on_tracks=False) if colmap_paths else None
-            # after the SIFT paths, when none of them left a model short only of points (on demo
-            # seeds 8 and 10 those beat the track path: 0.64 and 0.32 deg against 1.76 and 1.07)
+            # after the SIFT paths, and only when none of them left a model short only of points
+            # (such a model comes first: docs/cameras.md)
             use_tracks = cfg.track_paths and self.tracks is not None
             if result is None and self.near is None and colmap_paths and use_tracks:
                 self.info["track_keypoints"] = self._track_database()

@@ -377,8 +377,8 @@ def _for_each_block(
     if _POOL is None or _POOL._max_workers != threads:
         _POOL = ThreadPoolExecutor(threads, thread_name_prefix="splat-block")
     # This also makes the workers single-threaded: a thread takes its intra-op thread count from
-    # the process-wide setting at its first parallel op, and the pool's threads start inside map.
-    # (Setting it in a worker initializer instead, and leaving this out, was 2-3x slower.)
+    # the process-wide setting at its first parallel op, and the pool's threads start inside map
+    # (setting it in a worker initializer instead makes the blocks 2-3x slower).
     torch.set_num_threads(1)
     try:
         list(_POOL.map(fn, range(count)))

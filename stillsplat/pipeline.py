@@ -77,7 +77,7 @@ class PipelineConfig:
 
 
 # the cameras stage warns when a fitted fundamental matrix explains this share of the tracks more
-# than the cameras do (dog, horsejump-high, dance-twirl and the demo: 0.01-0.12; goat 0.29)
+# than the cameras do (recon.pose_checks.track_support; docs/cameras.md)
 TRACK_SUPPORT_GAP = 0.2
 LONG_CLIP_FRAMES = 150  # above this many frames the pipeline suggests keeping fewer
 
@@ -314,7 +314,7 @@ class Pipeline:
             self._log(
                 f"[cameras] warning: the poses explain {c:.0%} of the tracks between frame pairs, "
                 f"a rigid two-view model {f:.0%}: static structure with parallax may be masked as "
-                "moving (README.md, Limitations)"
+                "moving (docs/cameras.md)"
             )
         return support
 

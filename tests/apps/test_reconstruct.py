@@ -43,6 +43,7 @@ TINY_DEMO = (
 )
 
 
+@pytest.mark.slow
 def test_demo_small(tmp_path):
     out = tmp_path / "demo"
     res = run(*TINY_DEMO, "--out", out)
@@ -73,6 +74,7 @@ def test_demo_small(tmp_path):
     assert saved["demo"]["num_frames"] == 6 and saved["scene"]["width"] == 128
 
 
+@pytest.mark.slow
 def test_training_seed_varies_the_training_alone(tmp_path):
     outs = [tmp_path / "a", tmp_path / "b"]
     for out, seed in zip(outs, (0, 1)):
@@ -109,6 +111,7 @@ def test_help_explains():
     assert res.returncode == 0 and "--masks" in res.stdout and "--demo" in res.stdout
 
 
+@pytest.mark.slow
 def test_each_sequence_of_a_davis_root_gets_its_own_default_folder(tmp_path):
     rng = np.random.default_rng(0)
     for seq in ("a", "b"):

@@ -1,3 +1,4 @@
+
 """The classifier-training command line: a tiny training run, then --validate-only on its weights."""
 
 import json
@@ -5,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[2]
@@ -35,6 +37,7 @@ def run(tmp_path, *extra):
     )
 
 
+@pytest.mark.slow
 def test_validate_only_rewrites_the_figures_and_keeps_the_weights(tmp_path):
     res = run(tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]

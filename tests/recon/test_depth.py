@@ -26,6 +26,7 @@ def translating():
     return out
 
 
+@pytest.mark.slow
 def test_abs_rel_on_static_pixels(translating):
     everywhere = []
     for clip, depth in translating:

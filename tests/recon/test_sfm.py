@@ -92,6 +92,7 @@ def test_still_camera_takes_the_rotation_only_path():
     assert cams.info["far_depth"] == 1.0  # tells the depth stage where the shell is
 
 
+@pytest.mark.slow
 def test_followed_subject_does_not_fool_the_cameras():
     # a textured subject fills the centre and stays put in the image while the camera pans
     frames, Rs, K, masks = pan_clip(n=10, subject_frac=0.6)
@@ -115,6 +116,7 @@ def test_masks_reach_feature_extraction(tmp_path):
     assert (m[masks[0]] == 0).all() and (m[~masks[0]] > 0).mean() > 0.9  # black = no features
 
 
+@pytest.mark.slow
 def test_camera_translation_synthetic_clip():
     """A translating (orbiting) camera around a textured scene with one moving object."""
     from recon.synthetic import make_clip
@@ -138,6 +140,7 @@ def test_camera_translation_synthetic_clip():
     assert err["tdir_err_deg_median"] <= 5.0, err
 
 
+@pytest.mark.slow
 def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
     """When every path fails, one that failed only the point count is used, not rotation-only."""
     from recon.synthetic import make_clip
@@ -160,6 +163,7 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
     assert cams.info["path"] == "rotation_only"
 
 
+@pytest.mark.slow
 def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     """With SIFT capped at 40 features a frame no SIFT path registers the clip; the same paths on
     the dense tracks (exact ones here) do, and recover the cameras."""

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from segmentation.network import NetworkConfig
@@ -34,6 +35,7 @@ def test_collate_pads_and_samples():
     assert full["mask"].sum().item() == 80
 
 
+@pytest.mark.slow
 def test_short_training_learns_a_readable_label():
     wins = _toy_windows()
     cfg = SegmenterTrainConfig(steps=60, batch_windows=2, max_tracks=40, warmup=5, eval_every=60, lr=3e-3,

@@ -55,3 +55,22 @@ def test_weighted_loss_ignores_zero_weight_pixels():
 def test_ssim_shape_error():
     with pytest.raises(ValueError, match="ssim"):
         ssim(torch.zeros(4, 4, 3), torch.zeros(4, 5, 3))
+
+
+def test_photometric_loss_gradcheck_float64(device):
+    g = torch.Generator().manual_seed(2)
+    a = torch.rand(13, 14, 3, generator=g, dtype=torch.float64).to(device).requires_grad_(True)
+    b = torch.rand(13, 14, 3, generator=g, dtype=torch.float64).to(device)
+    w = (torch.rand(13, 14, generator=g, dtype=torch.float64) > 0.3).double().to(device)
+    for weight in (None, w):
+        assert torch.autograd.gradcheck(
+            lambda x, weight=weight: photometric_loss(x, b, weight, ssim_lambda=0.2), (a,)
+        )
+    # the SSIM term alone, through its windows
+    assert torch.autograd.gradcheck(lambda x: ssim(x, b, w), (a,))
+
+
+def test_photometric_loss_follows_the_device(device):
+    a = torch.rand(12, 12, 3, device=device)
+    loss = photometric_loss(a, torch.rand(12, 12, 3, device=device), torch.ones(12, 12, device=device))
+    assert loss.device.type == device.type and loss.shape == ()

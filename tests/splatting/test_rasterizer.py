@@ -10,7 +10,14 @@ TENSORS = ("means", "quats", "scales", "opacities", "colors", "staticness", "T_c
 
 
 def random_scene(
-    n=60, width=37, height=29, dtype=torch.float32, seed=0, opacity=(0.05, 0.95), spread=1.0
+    n=60,
+    width=37,
+    height=29,
+    dtype=torch.float32,
+    seed=0,
+    opacity=(0.05, 0.95),
+    spread=1.0,
+    device="cpu",
 ):
     """Gaussians in front of a slightly rotated, translated camera; many cross tile borders."""
     g = torch.Generator().manual_seed(seed)
@@ -41,7 +48,7 @@ def random_scene(
             [[30.0, 0, width / 2 + 0.3], [0, 31.0, height / 2 - 0.2], [0, 0, 1]], dtype=f64
         ),
     )
-    scene = {k: v.to(dtype) for k, v in scene.items()}
+    scene = {k: v.to(device, dtype) for k, v in scene.items()}
     scene.update(width=width, height=height)
     return scene
 
@@ -55,8 +62,8 @@ def loss_of(color, alpha, depth_accum, target):
 
 
 def compare(scene, settings=RasterSettings(), background=None, grad_tol=1e-3, fwd_tol=1e-4):
-    dtype = scene["means"].dtype
-    bg = torch.tensor([0.2, 0.5, 0.9], dtype=dtype) if background is None else background
+    dtype, device = scene["means"].dtype, scene["means"].device
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=dtype, device=device) if background is None else background
     fast_in, ref_in = with_grad(scene), with_grad(scene)
     out = rasterize(**fast_in, background=bg, settings=settings)
     ref = rasterize_dense(**ref_in, background=bg)
@@ -74,29 +81,35 @@ def compare(scene, settings=RasterSettings(), background=None, grad_tol=1e-3, fw
 
 
 @pytest.mark.parametrize("tile", [(8, 8), (4, 4), (16, 16), (5, 3)])
-def test_matches_dense_reference_float32(tile):
+def test_matches_dense_reference_float32(tile, device):
     out, ref = compare(
-        random_scene(seed=1), RasterSettings(tile_width=tile[0], tile_height=tile[1])
+        random_scene(seed=1, device=device),
+        RasterSettings(tile_width=tile[0], tile_height=tile[1]),
     )
+    assert out.color.device.type == device.type
     assert ref["alpha"].max() > 0.5  # the scene actually overlaps
 
 
-def test_matches_reference_with_clamped_alpha_and_early_stop():
+def test_matches_reference_with_clamped_alpha_and_early_stop(device):
     # opaque, heavily overlapping Gaussians: alpha' hits the 0.99 clamp and T drops below 1e-4
-    scene = random_scene(n=80, seed=2, opacity=(0.9, 1.0), spread=0.4)
+    scene = random_scene(n=80, seed=2, opacity=(0.9, 1.0), spread=0.4, device=device)
     scene["scales"] = scene["scales"] * 3
-    scene["staticness"] = 0.7 + 0.3 * torch.rand(80, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(0)
+    scene["staticness"] = (0.7 + 0.3 * torch.rand(80, generator=g)).to(device)
     out, ref = compare(scene)
     assert (ref["alpha"] > 1 - 1e-3).float().mean() > 0.1  # early stop reached on many pixels
     assert (scene["opacities"] > 0.99).any()  # and some alpha' are clamped
 
 
-def test_matches_reference_float64_exactly():
-    compare(random_scene(dtype=torch.float64, seed=3), fwd_tol=1e-10, grad_tol=1e-9)
+def test_matches_reference_float64_exactly(device):
+    scene = random_scene(dtype=torch.float64, seed=3, device=device)
+    compare(scene, fwd_tol=1e-10, grad_tol=1e-9)
 
 
-def test_gradcheck_float64():
-    scene = random_scene(n=5, width=12, height=10, dtype=torch.float64, seed=4, spread=0.3)
+def test_gradcheck_float64(device):
+    scene = random_scene(
+        n=5, width=12, height=10, dtype=torch.float64, seed=4, spread=0.3, device=device
+    )
     scene["scales"] = scene["scales"] * 2
     names = list(TENSORS)
 
@@ -105,7 +118,7 @@ def test_gradcheck_float64():
             **dict(zip(names, tensors)),
             width=12,
             height=10,
-            background=torch.full((3,), 0.3, dtype=torch.float64),
+            background=torch.full((3,), 0.3, dtype=torch.float64, device=device),
         )
         return out.color, out.alpha, out.depth
 

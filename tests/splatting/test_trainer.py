@@ -94,6 +94,7 @@ def perturbed(gt, seed=1):
     return p
 
 
+@pytest.mark.slow
 def test_fit_known_scene_held_out_psnr(dataset):
     gt, Ts, Ks, imgs = dataset
     train_ids = [i for i in range(24) if i % 6]
@@ -123,14 +124,20 @@ def test_fit_known_scene_held_out_psnr(dataset):
     assert res.curve[-1]["step"] == 800
 
 
-def test_training_is_deterministic(dataset):
+def test_training_is_deterministic(dataset, device):
     gt, Ts, Ks, imgs = dataset
-    views = TrainViews(imgs[:6], Ks[:6], Ts[:6])
+    views = TrainViews(imgs[:6], Ks[:6], Ts[:6])  # moved to the parameters' device by train()
     cfg = TrainConfig(iterations=30, densify=DensifyConfig(start=10, every=10), **FAST)
-    a = train(perturbed(gt), views, cfg, progress=False)
-    b = train(perturbed(gt), views, cfg, progress=False)
+
+    def run():
+        init = {k: v.to(device) for k, v in perturbed(gt).items()}
+        return train(init, views, cfg, progress=False)
+
+    a, b = run(), run()
     for k in a.params:
+        assert a.params[k].device.type == device.type
         assert torch.equal(a.params[k], b.params[k]), k
+    assert not torch.equal(a.params["means"], gt["means"].to(device))  # it trained
 
 
 def test_checkpoint_resume_matches_uninterrupted(dataset, tmp_path):
@@ -205,6 +212,7 @@ def test_loss_weights_exclude_pixels(dataset):
     assert p_masked > p_plain + 5
 
 
+@pytest.mark.slow
 def test_random_background_makes_a_covering_scene_opaque():
     # a wall behind the test scene covers every pixel, as a photograph's scene does: trained from
     # half-transparent Gaussians against black, the model can leave its surfaces see-through; against
@@ -277,3 +285,22 @@ def test_views_shape_checks():
             torch.eye(4).expand(2, 4, 4),
             torch.ones(2, 4, 4),
         )
+
+
+def test_se3_exp_gradcheck_and_known_values(device):
+    xi = torch.tensor(
+        [[0.1, -0.2, 0.3, 0.05, -0.02, 0.03], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]],
+        dtype=torch.float64,
+        device=device,
+    )
+    T = se3_exp(xi)
+    assert T.shape == (2, 4, 4) and T.device.type == device.type
+    assert torch.allclose(T[1], torch.eye(4, dtype=torch.float64, device=device))
+    R = T[0, :3, :3]
+    assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64, device=device), atol=1e-12)
+    # a pure rotation about z by 0.3 rad
+    rz = se3_exp(torch.tensor([[0, 0, 0, 0, 0, 0.3]], dtype=torch.float64, device=device))[0]
+    c, s = math.cos(0.3), math.sin(0.3)
+    expected = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float64, device=device)
+    assert torch.allclose(rz[:3, :3], expected, atol=1e-12)
+    assert torch.autograd.gradcheck(se3_exp, (xi.clone().requires_grad_(True),))

@@ -45,6 +45,7 @@ def check_results(results: dict, out: Path) -> None:
     assert set(m) == {"pred_vs_gt", "none_vs_gt", "static_psnr"}
 
 
+@pytest.mark.slow
 def test_recon_benchmark_locally_writes_results_and_reports(tmp_path):
     out = tmp_path / "bench"
     results = run_benchmark(two_scenes(tmp_path), out, str(REPO / "configs" / "fast.yaml"), TINY)
@@ -93,6 +94,7 @@ def test_recon_benchmark_as_ray_tasks(tmp_path):
     assert results["timing"]["backend"] == "ray"
 
 
+@pytest.mark.slow
 def test_recon_benchmark_takes_the_davis_resolution_from_the_settings(tmp_path):
     import subprocess
     import sys

@@ -21,6 +21,7 @@ from splatting.gaussians import load_ply
 from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
 
 REPO = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow  # every test runs the pipeline end to end
 
 TINY = [
     "scene.width=128",
