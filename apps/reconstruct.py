@@ -24,14 +24,30 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("scene", nargs="?", help="input scene (see above)")
-    p.add_argument("--demo", action="store_true", help="generate a built-in synthetic dynamic scene and run on it")
-    p.add_argument("--out", type=Path, help="output folder (default out/<scene name>; out/<sequence> for a DAVIS root, out/demo for --demo)")
-    p.add_argument("--masks", choices=["pred", "gt", "none"], help="which dynamic masks to exclude (default pred)")
+    p.add_argument(
+        "--demo",
+        action="store_true",
+        help="generate a built-in synthetic dynamic scene and run on it",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="output folder (default out/<scene name>; out/<sequence> for a DAVIS root, out/demo for --demo)",
+    )
+    p.add_argument(
+        "--masks",
+        choices=["pred", "gt", "none"],
+        help="which dynamic masks to exclude (default pred)",
+    )
     p.add_argument("--force", action="store_true", help="recompute every stage")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--seed", type=int, help="seed (default from the config; also the demo scene's seed)")
+    p.add_argument(
+        "--seed", type=int, help="seed (default from the config; also the demo scene's seed)"
+    )
     add_config_arguments(p)
     return p
 
@@ -62,18 +78,32 @@ def main(argv: list[str] | None = None) -> int:
         if args.demo:
             from stillsplat.demo import run_demo
 
-            metrics = run_demo(args.out or Path("out/demo"), cfg, force=args.force, quiet=args.quiet)
+            metrics = run_demo(
+                args.out or Path("out/demo"), cfg, force=args.force, quiet=args.quiet
+            )
         else:
             scene = Path(args.scene)
             # a DAVIS-style root holds many sequences: each gets its own default folder
             name = cfg.scene.sequence or (scene.stem if scene.is_file() else scene.resolve().name)
             out = args.out or Path("out") / name
             metrics = run_pipeline(scene, out, cfg, force=args.force, quiet=args.quiet)
-    except (PipelineError, ValueError, OSError) as e:  # OSError: missing files, permissions, a full disk
+    except (
+        PipelineError,
+        ValueError,
+        OSError,
+    ) as e:  # OSError: missing files, permissions, a full disk
         print(f"error: {e}", file=sys.stderr)
         return 1
     if not args.quiet:
-        keys = ("static_psnr_vs_truth", "static_ssim_vs_truth", "static_psnr_vs_truth_seen", "psnr_static_vs_input", "gaussians", "total_wall_s", "peak_rss_mb")
+        keys = (
+            "static_psnr_vs_truth",
+            "static_ssim_vs_truth",
+            "static_psnr_vs_truth_seen",
+            "psnr_static_vs_input",
+            "gaussians",
+            "total_wall_s",
+            "peak_rss_mb",
+        )
         summary = ", ".join(f"{k}={metrics[k]}" for k in keys if k in metrics)
         print(f"done: {summary}")
     return 0

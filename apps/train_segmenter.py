@@ -44,7 +44,9 @@ from segmentation.training import (
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_config_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument(
@@ -105,9 +107,13 @@ def main() -> None:
     print_figures(final, pixels)
 
 
-def validation_figures(model, cfg: SegmenterTrainConfig, val_windows: list, progress: bool) -> tuple[dict, dict]:
+def validation_figures(
+    model, cfg: SegmenterTrainConfig, val_windows: list, progress: bool
+) -> tuple[dict, dict]:
     """The track figures on the validation windows and the pixel figures on the validation clips."""
-    return evaluate(model, val_windows, cfg.threshold), pixel_validation(model, cfg, progress=progress)
+    return evaluate(model, val_windows, cfg.threshold), pixel_validation(
+        model, cfg, progress=progress
+    )
 
 
 def print_figures(final: dict, pixels: dict) -> None:
@@ -125,7 +131,11 @@ def validate_only(cfg: SegmenterTrainConfig, out: Path, progress: bool) -> None:
     model, features, payload_info = load_classifier(out)
     val_windows = load_windows(build_cache(cfg, "val", progress=progress))
     final, pixels = validation_figures(model, cfg, val_windows, progress)
-    figures = {"validation_tracks": final, "validation_pixels": pixels, "validated_with": provenance()}
+    figures = {
+        "validation_tracks": final,
+        "validation_pixels": pixels,
+        "validated_with": provenance(),
+    }
     summary = out.with_suffix(".json")
     info = read_json(summary) if summary.is_file() else {}
     save_classifier(out, model, features, {**payload_info, **figures})

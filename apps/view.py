@@ -28,30 +28,65 @@ from stillsplat.viewer.load import ViewerConfig, ViewerInputError, load_viewer_s
 
 def build_parser() -> argparse.ArgumentParser:
     d = ViewerConfig()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("path", help="output folder of apps/reconstruct.py, or a .ply file")
-    p.add_argument("--host", default=d.host, help=f"interface to bind (default {d.host}: this machine only)")
-    p.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port}; the next free one if taken)")
+    p.add_argument(
+        "--host", default=d.host, help=f"interface to bind (default {d.host}: this machine only)"
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=d.port,
+        help=f"port (default {d.port}; the next free one if taken)",
+    )
     p.add_argument(
         "--max-splats",
         type=int,
         default=d.max_splats,
         help=f"level-of-detail cap: show at most this many Gaussians, randomly chosen (default {d.max_splats:,})",
     )
-    p.add_argument("--max-points", type=int, default=d.max_points, help=f"cap on SfM points (default {d.max_points:,})")
     p.add_argument(
-        "--max-frustums", type=int, default=d.max_frustums, help=f"cap on camera frustums drawn (default {d.max_frustums})"
+        "--max-points",
+        type=int,
+        default=d.max_points,
+        help=f"cap on SfM points (default {d.max_points:,})",
     )
-    p.add_argument("--thumb-width", type=int, default=d.thumb_width, help=f"width of frustum images (default {d.thumb_width})")
-    p.add_argument("--show-dynamic", action="store_true", help="start with the dynamic Gaussians shown")
+    p.add_argument(
+        "--max-frustums",
+        type=int,
+        default=d.max_frustums,
+        help=f"cap on camera frustums drawn (default {d.max_frustums})",
+    )
+    p.add_argument(
+        "--thumb-width",
+        type=int,
+        default=d.thumb_width,
+        help=f"width of frustum images (default {d.thumb_width})",
+    )
+    p.add_argument(
+        "--show-dynamic", action="store_true", help="start with the dynamic Gaussians shown"
+    )
     p.add_argument(
         "--frustum-images",
         choices=list(IMAGE_MODES),
         help="what the camera frustums show at start (default: the frames, when there are any)",
     )
-    p.add_argument("--screenshot", metavar="PNG", help="save a screenshot of the viewer in headless Chromium and exit")
-    p.add_argument("--size", default="1400x800", help="screenshot size WIDTHxHEIGHT (default 1400x800)")
-    p.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for the screenshot (default 180)")
+    p.add_argument(
+        "--screenshot",
+        metavar="PNG",
+        help="save a screenshot of the viewer in headless Chromium and exit",
+    )
+    p.add_argument(
+        "--size", default="1400x800", help="screenshot size WIDTHxHEIGHT (default 1400x800)"
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=180.0,
+        help="seconds to wait for the screenshot (default 180)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -98,12 +133,16 @@ def main(argv: list[str] | None = None) -> int:
         modes = available_image_modes(scene)
         if args.frustum_images not in modes:
             viewer.stop()
-            raise SystemExit(f"error: --frustum-images {args.frustum_images!r} needs files {args.path} lacks; available: {modes}")
+            raise SystemExit(
+                f"error: --frustum-images {args.frustum_images!r} needs files {args.path} lacks; available: {modes}"
+            )
         viewer.image_mode.value = args.frustum_images
     try:
         if args.screenshot:
             ready_s = time.monotonic() - t0
-            times = browser.screenshot(viewer, args.screenshot, width=width, height=height, timeout_s=args.timeout)
+            times = browser.screenshot(
+                viewer, args.screenshot, width=width, height=height, timeout_s=args.timeout
+            )
             print(
                 f"wrote {args.screenshot}: {len(scene.splats):,} Gaussians shown; viewer ready after "
                 f"{ready_s:.1f} s, settled frame after {ready_s + times['frame_s']:.1f} s (wall clock)"

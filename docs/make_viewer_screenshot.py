@@ -17,9 +17,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("out", nargs="?", help="output folder to show (default: write a synthetic one)")
-    parser.add_argument("--png", default=str(ROOT / "docs" / "viewer.png"), help="where to write the picture")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "out", nargs="?", help="output folder to show (default: write a synthetic one)"
+    )
+    parser.add_argument(
+        "--png", default=str(ROOT / "docs" / "viewer.png"), help="where to write the picture"
+    )
     args = parser.parse_args()
     out = args.out
     if out is None:

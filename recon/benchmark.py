@@ -160,7 +160,9 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
                 # the tracks for the track paths; the refinement on them is measured below
                 cams, _ = estimate_cameras(
                     clip.video,
-                    dataclasses.replace(cfg, track_ba=dataclasses.replace(cfg.track_ba, enabled=False)),
+                    dataclasses.replace(
+                        cfg, track_ba=dataclasses.replace(cfg.track_ba, enabled=False)
+                    ),
                     masks=masks,
                     tracks=tracks,
                 )
@@ -211,7 +213,9 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
             "clips": len(sfm),
             "accepted": int(sum(r[runs[1]]["accepted"] for r in sfm)),
             **{
-                key: [float(np.nanmedian([r[run][key] for r in sfm])) if sfm else None for run in runs]
+                key: [
+                    float(np.nanmedian([r[run][key] for r in sfm])) if sfm else None for run in runs
+                ]
                 for key in ("rot_err_deg_median", "tdir_err_deg_median")
             },
         }
@@ -287,7 +291,11 @@ def write_camera_report(results: dict[str, Any], out: Path) -> None:
         for r in syn["clips"]:
             a, b = r["masks_none"], r["masks_gt"]
             ba = r.get("masks_none_track_ba")
-            refined = "" if ba is None else f"{ba['rot_err_deg_median']:.2f}" + ("" if ba["accepted"] else " (kept SfM)")
+            refined = (
+                ""
+                if ba is None
+                else f"{ba['rot_err_deg_median']:.2f}" + ("" if ba["accepted"] else " (kept SfM)")
+            )
             lines.append(
                 f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | {refined} | "
                 f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | {b['focal_err_rel']:.3f} | "

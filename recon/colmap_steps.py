@@ -131,8 +131,7 @@ def extract_and_match(
         database = pycolmap.Database.open(str(db))
         try:
             counts = [
-                database.num_keypoints_for_image(im.image_id)
-                for im in database.read_all_images()
+                database.num_keypoints_for_image(im.image_id) for im in database.read_all_images()
             ]
         finally:
             database.close()

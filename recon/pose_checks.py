@@ -238,7 +238,9 @@ def _sampson(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     b = np.c_[xb, np.ones(len(xb))]
     Fa, Ftb = a @ F.T, b @ F
     num = np.einsum("ij,ij->i", b, Fa) ** 2
-    return np.sqrt(num / np.maximum(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2, 1e-18))
+    return np.sqrt(
+        num / np.maximum(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2, 1e-18)
+    )
 
 
 def track_support(
@@ -281,14 +283,23 @@ def track_support(
         if F is None or F.shape[0] < 3:
             continue
         fund = int((_sampson(F[:3], xa, xb) < tol_px).sum())
-        cam = int((static_residual(xa, xb, K[a], K[b], T_cam_world[a], T_cam_world[b], min_depth) < tol_px).sum())
+        cam = int(
+            (
+                static_residual(xa, xb, K[a], K[b], T_cam_world[a], T_cam_world[b], min_depth)
+                < tol_px
+            ).sum()
+        )
         ok_cam += cam
         ok_fund += fund
         total += len(xa)
         pairs.append([a, b, round(cam / len(xa), 3), round(fund / len(xa), 3)])
     if not total:
         return {"cameras": None, "fundamental": None, "pairs": pairs}
-    return {"cameras": round(ok_cam / total, 3), "fundamental": round(ok_fund / total, 3), "pairs": pairs}
+    return {
+        "cameras": round(ok_cam / total, 3),
+        "fundamental": round(ok_fund / total, 3),
+        "pairs": pairs,
+    }
 
 
 def track_support_of(

@@ -1,8 +1,8 @@
 """Pose utilities shared by the camera paths: candidate models, gaps and gauge.
 
-    model = Model(K, T, registered, points)       # what a mapping path produces
-    T = interpolate_poses(model.T, model.registered)
-    T, points, scale = normalize_gauge(T, points)  # world = first camera, median depth 1
+model = Model(K, T, registered, points)       # what a mapping path produces
+T = interpolate_poses(model.T, model.registered)
+T, points, scale = normalize_gauge(T, points)  # world = first camera, median depth 1
 """
 
 from __future__ import annotations

@@ -195,7 +195,9 @@ def estimate_cameras(
         raise ValueError(f"CameraConfig.paths: unknown {unknown}; choose from {list(PATHS)}")
     unknown = [p for p in cfg.track_paths if p not in COLMAP_PATHS]
     if unknown:
-        raise ValueError(f"CameraConfig.track_paths: unknown {unknown}; choose from {list(COLMAP_PATHS)}")
+        raise ValueError(
+            f"CameraConfig.track_paths: unknown {unknown}; choose from {list(COLMAP_PATHS)}"
+        )
     if cfg.backend not in _BACKENDS:
         raise ValueError(
             f"CameraConfig.backend {cfg.backend!r} is not registered; available: {sorted(_BACKENDS)}"
@@ -494,9 +496,7 @@ class _PathSearch:
             return [(cfg.seed, focal), (cfg.seed, prior)]  # the estimate, then the prior
         return [(cfg.seed, focal)]
 
-    def _try_paths(
-        self, paths: list[str], on_tracks: bool
-    ) -> tuple[Cameras, SparsePoints] | None:
+    def _try_paths(self, paths: list[str], on_tracks: bool) -> tuple[Cameras, SparsePoints] | None:
         """Map with each path (and its runs) until a model passes; its result or None.
         ``on_tracks``: on the dense tracks' database (paths named ``tracks_<path>``)."""
         for base in paths:

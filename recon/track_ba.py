@@ -84,7 +84,9 @@ def _points(rec, pids: list[int]) -> np.ndarray:
     return out
 
 
-def _support(tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: TrackBAConfig) -> float:
+def _support(
+    tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: TrackBAConfig
+) -> float:
     """Share of the tracks between frame pairs that poses T explain (points X give the nearest depth)."""
     from recon.pose_checks import track_support_of
 
@@ -92,9 +94,7 @@ def _support(tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: T
     return float(res["cameras"]) if res["cameras"] is not None else 0.0
 
 
-def select_tracks(
-    tracks: Tracks, masks: np.ndarray | None, cfg: TrackBAConfig
-) -> np.ndarray:
+def select_tracks(tracks: Tracks, masks: np.ndarray | None, cfg: TrackBAConfig) -> np.ndarray:
     """Indices of the tracks used: visible in ``min_length`` frames, never on a known dynamic pixel."""
     vis = tracks.visible
     ok = vis.sum(0) >= cfg.min_length
@@ -121,8 +121,11 @@ def _track_reconstruction(
     for i in range(n):
         fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
         cam = pycolmap.Camera(
-            model="PINHOLE", width=cameras.width, height=cameras.height,
-            params=[fx, fy, cx, cy], camera_id=i + 1,
+            model="PINHOLE",
+            width=cameras.width,
+            height=cameras.height,
+            params=[fx, fy, cx, cy],
+            camera_id=i + 1,
         )
         rec.add_camera_with_trivial_rig(cam)
     point_idx = np.full((n, len(keep)), -1, np.int64)

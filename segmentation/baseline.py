@@ -35,7 +35,9 @@ def _dis() -> cv2.DISOpticalFlow:
     return cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
 
 
-def homography_residual(flow: np.ndarray, *, ransac_px: float = 1.0, grid_step: int = 4) -> np.ndarray:
+def homography_residual(
+    flow: np.ndarray, *, ransac_px: float = 1.0, grid_step: int = 4
+) -> np.ndarray:
     """flow [H, W, 2] -> |flow - homography flow| [H, W] for the RANSAC homography of the flow."""
     h, w = flow.shape[:2]
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -50,11 +52,15 @@ def homography_residual(flow: np.ndarray, *, ransac_px: float = 1.0, grid_step: 
     return np.linalg.norm(dst - warped, axis=-1)
 
 
-def baseline_masks(frames: np.ndarray, cfg: BaselineConfig | None = None, *, progress: bool = True) -> np.ndarray:
+def baseline_masks(
+    frames: np.ndarray, cfg: BaselineConfig | None = None, *, progress: bool = True
+) -> np.ndarray:
     """frames [N, H, W, 3] uint8 -> masks [N, H, W] bool (True = moving)."""
     cfg = cfg or BaselineConfig()
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-        raise ValueError(f"baseline_masks: frames must be [N, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
+        raise ValueError(
+            f"baseline_masks: frames must be [N, H, W, 3] uint8, got {frames.shape} {frames.dtype}"
+        )
     n, H, W = frames.shape[:3]
     if n < 2:
         raise ValueError("baseline_masks needs at least 2 frames")

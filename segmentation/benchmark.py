@@ -43,10 +43,18 @@ class MaskBenchmarkConfig:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--davis-root", default=os.environ.get("DAVIS_ROOT"), help="DAVIS root (JPEGImages/480p/<seq>); default $DAVIS_ROOT")
+    p.add_argument(
+        "--davis-root",
+        default=os.environ.get("DAVIS_ROOT"),
+        help="DAVIS root (JPEGImages/480p/<seq>); default $DAVIS_ROOT",
+    )
     p.add_argument("--sequences", default="", help="comma-separated sequence names (default: all)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--geometry", default=None, help="folder caching tracks/cameras/depth per sequence (default OUT/geometry)")
+    p.add_argument(
+        "--geometry",
+        default=None,
+        help="folder caching tracks/cameras/depth per sequence (default OUT/geometry)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_config_arguments(p)
 
@@ -79,24 +87,32 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
     times: dict[str, float] = {}
     folder.mkdir(parents=True, exist_ok=True)
     tracks = _cached(
-        folder / "tracks.npz", "tracks_cpu_s", times,
+        folder / "tracks.npz",
+        "tracks_cpu_s",
+        times,
         lambda p: _load_npz(p, Tracks, "xy", "visible"),
         lambda: compute_tracks(video.frames, progress=progress),
         lambda p, t: atomic_save_npz(p, xy=t.xy, visible=t.visible),
     )
     cameras = _cached(
-        folder / "cameras.json", "cameras_cpu_s", times,
+        folder / "cameras.json",
+        "cameras_cpu_s",
+        times,
         Cameras.load,
         lambda: estimate_cameras(video, progress=progress, tracks=tracks)[0],
         lambda p, c: c.save(p),
     )
-    _check_cached(folder, video, tracks, cameras, None)  # before depth is computed from these cameras
+    _check_cached(
+        folder, video, tracks, cameras, None
+    )  # before depth is computed from these cameras
     try:
         from recon.depth import estimate_depth
     except ImportError:  # the depth stage is optional for the features
         return tracks, cameras, None, times
     depth = _cached(
-        folder / "depth.npz", "depth_cpu_s", times,
+        folder / "depth.npz",
+        "depth_cpu_s",
+        times,
         lambda p: _load_npz(p, Depth, "depth", "confidence"),
         lambda: estimate_depth(video.frames, cameras, None),
         lambda p, d: atomic_save_npz(p, depth=d.depth, confidence=d.confidence),
@@ -108,8 +124,12 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
 def _check_cached(folder: Path, video, tracks, cameras, depth) -> None:
     """Refuse geometry cached for other frames or another working size (a changed max_frames or width)."""
     n, size = len(video), (video.width, video.height)
-    got_n = {tracks.xy.shape[0], len(cameras)} | ({len(depth.depth)} if depth is not None else set())
-    got_size = {(cameras.width, cameras.height)} | ({(depth.depth.shape[2], depth.depth.shape[1])} if depth is not None else set())
+    got_n = {tracks.xy.shape[0], len(cameras)} | (
+        {len(depth.depth)} if depth is not None else set()
+    )
+    got_size = {(cameras.width, cameras.height)} | (
+        {(depth.depth.shape[2], depth.depth.shape[1])} if depth is not None else set()
+    )
     if got_n != {n} or got_size != {size}:
         raise SystemExit(
             f"{folder}: the cached geometry is for {sorted(got_n)} frames at {sorted(got_size)} px, but the sequence "
@@ -125,7 +145,9 @@ def upsample_masks(masks: np.ndarray, width: int, height: int) -> np.ndarray:
     """[N, h, w] bool or float in [0, 1] -> [N, height, width] bool (bilinear, then > 0.5)."""
     out = np.zeros((len(masks), height, width), bool)
     for i, m in enumerate(masks):
-        out[i] = cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR) > 0.5
+        out[i] = (
+            cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR) > 0.5
+        )
     return out
 
 
@@ -159,7 +181,9 @@ def write_mask_report(path: Path, results: dict[str, Any]) -> None:
             f"| {name} | {r['frames']} | {_fmt(r['coarse'])} | {_fmt(r['refined'])} | {_fmt(r['baseline'])} | {r['masks_cpu_s_per_50']:.1f} |"
         )
     m = results["mean"]
-    lines.append(f"| **mean** | | {_fmt(m['coarse'])} | {_fmt(m['refined'])} | {_fmt(m['baseline'])} | {results['masks_cpu_s_per_50_mean']:.1f} |")
+    lines.append(
+        f"| **mean** | | {_fmt(m['coarse'])} | {_fmt(m['refined'])} | {_fmt(m['baseline'])} | {results['masks_cpu_s_per_50_mean']:.1f} |"
+    )
     lines += ["", f"Geometry: {results['geometry_note']}", ""]
     if results.get("overlays"):
         lines += ["## Overlays (red = refined mask, green = ground-truth outline)", ""]
@@ -178,8 +202,12 @@ def run(args: argparse.Namespace) -> None:
     root = Path(args.davis_root)
     seq_dir = root / "JPEGImages" / "480p"
     if not seq_dir.is_dir():
-        raise SystemExit(f"{seq_dir} does not exist; --davis-root must hold JPEGImages/480p/<sequence>/")
-    names = [s for s in args.sequences.split(",") if s] or sorted(p.name for p in seq_dir.iterdir() if p.is_dir())
+        raise SystemExit(
+            f"{seq_dir} does not exist; --davis-root must hold JPEGImages/480p/<sequence>/"
+        )
+    names = [s for s in args.sequences.split(",") if s] or sorted(
+        p.name for p in seq_dir.iterdir() if p.is_dir()
+    )
     missing = [s for s in names if not (seq_dir / s).is_dir()]
     if missing:
         raise SystemExit(f"sequences {missing} are not in {seq_dir}")
@@ -203,11 +231,15 @@ def run(args: argparse.Namespace) -> None:
         video = scene.video
         gt = video.masks_for_scoring
         if gt is None:
-            raise SystemExit(f"{name}: no ground-truth masks under {root / 'Annotations' / '480p' / name}")
+            raise SystemExit(
+                f"{name}: no ground-truth masks under {root / 'Annotations' / '480p' / name}"
+            )
         H0, W0 = gt.shape[1:]
         tracks, cameras, depth, geo_times = _geometry(video, geo_root / name, progress)
         t0 = time.process_time()
-        masks = segment_video(video, tracks, cameras, depth, cfg.segmentation, model=model, backbone=backbone)
+        masks = segment_video(
+            video, tracks, cameras, depth, cfg.segmentation, model=model, backbone=backbone
+        )
         masks_cpu = time.process_time() - t0
         t0 = time.process_time()
         base = baseline_masks(video.frames, cfg.baseline, progress=False)
@@ -230,25 +262,46 @@ def run(args: argparse.Namespace) -> None:
         }
         results["sequences"][name] = r
         if progress:
-            print(f"{name:16s} refined {_fmt(r['refined'])}  coarse {_fmt(r['coarse'])}  baseline {_fmt(r['baseline'])}  {r['masks_cpu_s_per_50']:.1f} CPU-s/50f", flush=True)
+            print(
+                f"{name:16s} refined {_fmt(r['refined'])}  coarse {_fmt(r['coarse'])}  baseline {_fmt(r['baseline'])}  {r['masks_cpu_s_per_50']:.1f} CPU-s/50f",
+                flush=True,
+            )
         # overlays at the ground-truth resolution
         frames_full = None
         for j in np.linspace(0, n - 1, cfg.overlays).astype(int) if cfg.overlays > 0 else []:
             if frames_full is None:
-                frames_full = load_scene(root, sequence=name, width=0, max_frames=cfg.max_frames).video.frames
+                frames_full = load_scene(
+                    root, sequence=name, width=0, max_frames=cfg.max_frames
+                ).video.frames
             rel = f"overlays/{name}_{int(j):05d}.jpg"
             atomic_write_image(out / rel, overlay(frames_full[j], final_full[j], gt[j]))
             results["overlays"].append(rel)
         # the masks themselves, for inspection
-        atomic_save_npz(out / "masks" / f"{name}.npz", coarse=(masks.coarse * 255).astype(np.uint8), final=masks.final, baseline=base)
+        atomic_save_npz(
+            out / "masks" / f"{name}.npz",
+            coarse=(masks.coarse * 255).astype(np.uint8),
+            final=masks.final,
+            baseline=base,
+        )
     seqs = results["sequences"]
-    results["mean"] = {k: mean_metrics({s: v[k] for s, v in seqs.items()}) for k in ("coarse", "refined", "baseline")}
-    results["masks_cpu_s_per_50_mean"] = float(np.mean([v["masks_cpu_s_per_50"] for v in seqs.values()]))
+    results["mean"] = {
+        k: mean_metrics({s: v[k] for s, v in seqs.items()})
+        for k in ("coarse", "refined", "baseline")
+    }
+    results["masks_cpu_s_per_50_mean"] = float(
+        np.mean([v["masks_cpu_s_per_50"] for v in seqs.values()])
+    )
     results["geometry_note"] = (
         "tracks recon.tracks.compute_tracks, cameras recon.sfm.estimate_cameras, depth "
-        + ("recon.depth.estimate_depth" if any(v["depth"] for v in seqs.values()) else "not available (features without depth)")
+        + (
+            "recon.depth.estimate_depth"
+            if any(v["depth"] for v in seqs.values())
+            else "not available (features without depth)"
+        )
     )
     atomic_write_json(out / "results.json", results)
     write_mask_report(out / "report.md", results)
     m = results["mean"]
-    print(f"{'MEAN':16s} refined {_fmt(m['refined'])}  coarse {_fmt(m['coarse'])}  baseline {_fmt(m['baseline'])}")
+    print(
+        f"{'MEAN':16s} refined {_fmt(m['refined'])}  coarse {_fmt(m['coarse'])}  baseline {_fmt(m['baseline'])}"
+    )

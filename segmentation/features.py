@@ -39,25 +39,55 @@ from recon.tracks import pixels_at_tracks
 from recon.types import Cameras, Depth, Tracks
 
 CHANNELS: tuple[str, ...] = (
-    "x", "y",  # position / size, centred
-    "dx", "dy",  # offset to the previous frame, in % of the image size
-    "hx", "hy",  # offset minus the previous-frame homography's motion, in % of the image size
-    "logd", "dlogd", "conf", "has_depth",  # log depth / median, its change, depth confidence, depth known
-    "focal", "drx", "dry", "drz", "dtx", "dty", "dtz", "base_ref", "rot_ref",  # camera
-    "res_h1", "res_h1_rel",  # homography residual to the previous frame (absolute, relative)
-    "res_href", "res_href_rel",  # homography residual to the reference frame
-    "res_samp", "res_samp_rel",  # Sampson error to the reference frame
-    "res_tri", "res_tri_rel",  # reprojection residual of the triangulated point
-    "res_dep", "res_dep_rel", "dep_incons",  # depth-based reprojection residual, depth inconsistency
-    "vis", "time",
+    "x",
+    "y",  # position / size, centred
+    "dx",
+    "dy",  # offset to the previous frame, in % of the image size
+    "hx",
+    "hy",  # offset minus the previous-frame homography's motion, in % of the image size
+    "logd",
+    "dlogd",
+    "conf",
+    "has_depth",  # log depth / median, its change, depth confidence, depth known
+    "focal",
+    "drx",
+    "dry",
+    "drz",
+    "dtx",
+    "dty",
+    "dtz",
+    "base_ref",
+    "rot_ref",  # camera
+    "res_h1",
+    "res_h1_rel",  # homography residual to the previous frame (absolute, relative)
+    "res_href",
+    "res_href_rel",  # homography residual to the reference frame
+    "res_samp",
+    "res_samp_rel",  # Sampson error to the reference frame
+    "res_tri",
+    "res_tri_rel",  # reprojection residual of the triangulated point
+    "res_dep",
+    "res_dep_rel",
+    "dep_incons",  # depth-based reprojection residual, depth inconsistency
+    "vis",
+    "time",
 )
 CHANNEL_GROUPS: dict[str, tuple[str, ...]] = {
     "position": ("x", "y", "dx", "dy", "hx", "hy", "vis", "time"),
     "depth": ("logd", "dlogd", "conf", "has_depth"),
     "camera": ("focal", "drx", "dry", "drz", "dtx", "dty", "dtz", "base_ref", "rot_ref"),
     "geometry": (
-        "res_h1", "res_h1_rel", "res_href", "res_href_rel", "res_samp", "res_samp_rel",
-        "res_tri", "res_tri_rel", "res_dep", "res_dep_rel", "dep_incons",
+        "res_h1",
+        "res_h1_rel",
+        "res_href",
+        "res_href_rel",
+        "res_samp",
+        "res_samp_rel",
+        "res_tri",
+        "res_tri_rel",
+        "res_dep",
+        "res_dep_rel",
+        "dep_incons",
     ),
 }
 CH = {name: i for i, name in enumerate(CHANNELS)}
@@ -72,7 +102,9 @@ class FeatureConfig:
     residual_unit: float = 0.001  # residuals are expressed in units of this share of max(W, H)
     ransac_share: float = 0.003  # homography RANSAC threshold as a share of max(W, H)
     sem_stride: int = 8  # stride of the semantic maps computed for features
-    max_tracks: int = 3000  # at most this many tracks per window, spread evenly over the reference frame
+    max_tracks: int = (
+        3000  # at most this many tracks per window, spread evenly over the reference frame
+    )
 
 
 @dataclass
@@ -126,7 +158,14 @@ def _fit_homographies(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, thr: flo
         m = ok[p]
         if m.sum() < 8:
             continue
-        H, _ = cv2.findHomography(src[p, m].astype(np.float64), dst[p, m].astype(np.float64), cv2.RANSAC, thr, maxIters=1000, confidence=0.995)
+        H, _ = cv2.findHomography(
+            src[p, m].astype(np.float64),
+            dst[p, m].astype(np.float64),
+            cv2.RANSAC,
+            thr,
+            maxIters=1000,
+            confidence=0.995,
+        )
         if H is not None:
             out[p] = H
     return out
@@ -150,15 +189,27 @@ def _axis_angle(R: np.ndarray) -> np.ndarray:
 def _skew(t: np.ndarray) -> np.ndarray:
     z = np.zeros(t.shape[:-1])
     return np.stack(
-        [np.stack([z, -t[..., 2], t[..., 1]], -1), np.stack([t[..., 2], z, -t[..., 0]], -1), np.stack([-t[..., 1], t[..., 0], z], -1)],
+        [
+            np.stack([z, -t[..., 2], t[..., 1]], -1),
+            np.stack([t[..., 2], z, -t[..., 0]], -1),
+            np.stack([-t[..., 1], t[..., 0], z], -1),
+        ],
         -2,
     )
 
 
 def _sample_maps(maps: np.ndarray, xy: np.ndarray, width: int, height: int) -> np.ndarray:
     """Bilinear sample of maps [T, C, h, w] covering a width x height image at xy [T, K, 2] -> [T, K, C]."""
-    grid = torch.from_numpy(np.stack([xy[..., 0] / width * 2 - 1, xy[..., 1] / height * 2 - 1], -1)).float()
-    out = F.grid_sample(torch.from_numpy(np.ascontiguousarray(maps)).float(), grid[:, :, None], mode="bilinear", padding_mode="border", align_corners=False)
+    grid = torch.from_numpy(
+        np.stack([xy[..., 0] / width * 2 - 1, xy[..., 1] / height * 2 - 1], -1)
+    ).float()
+    out = F.grid_sample(
+        torch.from_numpy(np.ascontiguousarray(maps)).float(),
+        grid[:, :, None],
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    )
     return out[..., 0].permute(0, 2, 1).numpy()
 
 
@@ -224,14 +275,22 @@ def _triangulate_residual(xn: np.ndarray, ok: np.ndarray, T: np.ndarray) -> np.n
 # ----------------------------------------------------------------------------- features
 
 
-def _check_inputs(tracks: Tracks, cameras: Cameras, depth: Depth | None, sem_maps: np.ndarray | None) -> None:
+def _check_inputs(
+    tracks: Tracks, cameras: Cameras, depth: Depth | None, sem_maps: np.ndarray | None
+) -> None:
     n, k = tracks.visible.shape
     if tracks.xy.shape != (n, k, 2):
-        raise ValueError(f"Tracks.xy {tracks.xy.shape} must be [N, K, 2] matching visible {tracks.visible.shape}")
+        raise ValueError(
+            f"Tracks.xy {tracks.xy.shape} must be [N, K, 2] matching visible {tracks.visible.shape}"
+        )
     if len(cameras) != n:
         raise ValueError(f"{len(cameras)} cameras for {n} frames of tracks")
-    if depth is not None and (depth.depth.shape[0] != n or depth.depth.shape != depth.confidence.shape):
-        raise ValueError(f"Depth {depth.depth.shape} / confidence {depth.confidence.shape} must be [N={n}, H, W]")
+    if depth is not None and (
+        depth.depth.shape[0] != n or depth.depth.shape != depth.confidence.shape
+    ):
+        raise ValueError(
+            f"Depth {depth.depth.shape} / confidence {depth.confidence.shape} must be [N={n}, H, W]"
+        )
     if sem_maps is not None and (sem_maps.ndim != 4 or len(sem_maps) != n):
         raise ValueError(f"semantic maps {sem_maps.shape} must be [N={n}, C, h, w]")
 
@@ -506,7 +565,9 @@ def window_features(
     return WindowFeatures(frames, ref, ids, xy32, vis.T.copy(), traj, sem)
 
 
-def _semantic(maps: np.ndarray | None, xy: np.ndarray, vis: np.ndarray, W: int, H: int, comps: int) -> np.ndarray:
+def _semantic(
+    maps: np.ndarray | None, xy: np.ndarray, vis: np.ndarray, W: int, H: int, comps: int
+) -> np.ndarray:
     """Whitened principal components [K, comps] of the tracks' mean semantic features."""
     k = xy.shape[1]
     out = np.zeros((k, comps), np.float32)
@@ -539,4 +600,7 @@ def video_features(
     """Features of every window of the clip (see :func:`window_starts`)."""
     cfg = cfg or FeatureConfig()
     n = len(tracks.xy)
-    return [window_features(tracks, cameras, depth, sem_maps, s, cfg) for s in window_starts(n, cfg.window, cfg.stride)]
+    return [
+        window_features(tracks, cameras, depth, sem_maps, s, cfg)
+        for s in window_starts(n, cfg.window, cfg.stride)
+    ]

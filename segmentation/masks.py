@@ -39,7 +39,9 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "segmenter.pt"
 
 @dataclass
 class SegmentationConfig:
-    weights: str | None = None  # classifier weights; None = the ones shipped in segmentation/weights/
+    weights: str | None = (
+        None  # classifier weights; None = the ones shipped in segmentation/weights/
+    )
     threshold: float = 0.7  # α: tracks / pixels above this probability are dynamic
     splat_sigma: float = 0.7  # Gaussian splat width, as a share of the track spacing
     min_weight: float = 0.05  # pixels with less splatted weight than this have no evidence (p = 0)
@@ -47,20 +49,32 @@ class SegmentationConfig:
     # and the pixel, with this width (chosen on synthetic validation clips); None = plain Gaussian
     splat_colour_sigma: float | None = 8.0
     max_tracks: int = 4096  # tracks per classifier call (larger windows are split)
-    tracks_per_window: int | None = None  # tracks classified per window; None = the weights' feature setting
+    tracks_per_window: int | None = (
+        None  # tracks classified per window; None = the weights' feature setting
+    )
     device: str | None = None  # torch device for the classifier and backbone; None = cpu
     features: FeatureConfig = field(default_factory=FeatureConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
-def save_classifier(path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]) -> None:
+def save_classifier(
+    path: str | Path, model: TrajectoryClassifier, features: FeatureConfig, info: dict[str, Any]
+) -> None:
     """Write weights + the configs they were trained with (atomic)."""
     from common.atomic import atomic_path
     from common.config import to_dict
 
-    state = {k: v.detach().cpu().half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
-    payload = {"state_dict": state, "network": to_dict(model.cfg), "features": to_dict(features), "info": info}
+    state = {
+        k: v.detach().cpu().half() if v.is_floating_point() else v
+        for k, v in model.state_dict().items()
+    }
+    payload = {
+        "state_dict": state,
+        "network": to_dict(model.cfg),
+        "features": to_dict(features),
+        "info": info,
+    }
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 
@@ -80,7 +94,9 @@ def weights_digest(path: str | Path | None = None) -> str | None:
     return h.hexdigest()
 
 
-def load_classifier(path: str | Path | None = None, device: str | torch.device | None = None) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
+def load_classifier(
+    path: str | Path | None = None, device: str | torch.device | None = None
+) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
     """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config, info)."""
     from common.config import build_config
 
@@ -93,14 +109,20 @@ def load_classifier(path: str | Path | None = None, device: str | torch.device |
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors come in many types
-        raise ValueError(f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere") from e
+        raise ValueError(
+            f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere"
+        ) from e
     try:
         net_cfg = build_config(NetworkConfig, payload["network"])
         feat_cfg = build_config(FeatureConfig, payload["features"])
         model = TrajectoryClassifier(net_cfg)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
+        model.load_state_dict(
+            {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        )
     except (KeyError, RuntimeError, ValueError) as e:
-        raise ValueError(f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere") from e
+        raise ValueError(
+            f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere"
+        ) from e
     model.eval()
     if device is not None:
         model.to(device)
@@ -109,7 +131,11 @@ def load_classifier(path: str | Path | None = None, device: str | torch.device |
 
 @torch.no_grad()
 def classify_windows(
-    model: TrajectoryClassifier, windows: list[WindowFeatures], *, max_tracks: int = 4096, progress: bool = False
+    model: TrajectoryClassifier,
+    windows: list[WindowFeatures],
+    *,
+    max_tracks: int = 4096,
+    progress: bool = False,
 ) -> list[np.ndarray]:
     """Probability [K] that each track of each window is dynamic."""
     device = next(model.parameters()).device
@@ -147,7 +173,9 @@ def window_spacing(windows: list[WindowFeatures]) -> float:
     """Median nearest-neighbour distance of the classified tracks in their reference frames (pixels)."""
     from scipy.spatial import cKDTree
 
-    dists = [cKDTree(w.xy[:, w.ref]).query(w.xy[:, w.ref], k=2)[0][:, 1] for w in windows if len(w) >= 2]
+    dists = [
+        cKDTree(w.xy[:, w.ref]).query(w.xy[:, w.ref], k=2)[0][:, 1] for w in windows if len(w) >= 2
+    ]
     return float(np.median(np.concatenate(dists))) if dists else 8.0
 
 
@@ -236,7 +264,9 @@ def coarse_probabilities(
     bilateral = guide is not None and colour_sigma is not None and colour_sigma > 0
     for t in range(n):
         if bilateral:
-            a, b = _bilateral_splat(num[t], den[t], guide[t], sigma, ksize // 2, float(colour_sigma))
+            a, b = _bilateral_splat(
+                num[t], den[t], guide[t], sigma, ksize // 2, float(colour_sigma)
+            )
         else:
             a = cv2.GaussianBlur(num[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
             b = cv2.GaussianBlur(den[t], (ksize, ksize), sigma, borderType=cv2.BORDER_CONSTANT)
@@ -246,16 +276,25 @@ def coarse_probabilities(
 
 
 def coarse_masks(
-    windows: list[WindowFeatures], probs: list[np.ndarray], frames: np.ndarray, cfg: SegmentationConfig
+    windows: list[WindowFeatures],
+    probs: list[np.ndarray],
+    frames: np.ndarray,
+    cfg: SegmentationConfig,
 ) -> np.ndarray:
     """The coarse probability maps [N, H, W] of classified windows, splatted as the pipeline does
     (``cfg``'s splat width, evidence floor and edge-aware colour width, guided by ``frames``
     [N, H, W, 3] uint8); shared by :func:`segment_video` and the trainer's pixel validation."""
     n, height, width = frames.shape[:3]
     return coarse_probabilities(
-        windows, probs, n, height, width,
+        windows,
+        probs,
+        n,
+        height,
+        width,
         sigma=cfg.splat_sigma * window_spacing(windows),  # after thinning, not of all tracks
-        min_weight=cfg.min_weight, guide=frames, colour_sigma=cfg.splat_colour_sigma,
+        min_weight=cfg.min_weight,
+        guide=frames,
+        colour_sigma=cfg.splat_colour_sigma,
     )
 
 
@@ -274,7 +313,9 @@ def segment_video(
     cfg = cfg or SegmentationConfig()
     n = len(video)
     if tracks.xy.shape[0] != n or len(cameras) != n:
-        raise ValueError(f"segment_video: {n} frames but tracks for {tracks.xy.shape[0]} and {len(cameras)} cameras")
+        raise ValueError(
+            f"segment_video: {n} frames but tracks for {tracks.xy.shape[0]} and {len(cameras)} cameras"
+        )
     W, H = cameras.width, cameras.height
     frames = video.frames
     if (video.width, video.height) != (W, H):
@@ -288,7 +329,11 @@ def segment_video(
         feat_cfg = dataclasses.replace(feat_cfg, max_tracks=int(cfg.tracks_per_window))
     if backbone is None:
         backbone = build_backbone(cfg.backbone).to(device)
-    sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride).cpu().numpy()
+    sem = (
+        semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=feat_cfg.sem_stride)
+        .cpu()
+        .numpy()
+    )
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=progress)
     coarse = coarse_masks(windows, probs, frames, cfg)

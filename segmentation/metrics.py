@@ -24,7 +24,9 @@ def _ratio(num: int, den: int, empty: bool) -> float:
 def frame_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     """pred, gt [H, W] bool (True = dynamic) -> {"acc", "iou", "pre", "rec"} as fractions in [0, 1]."""
     if pred.shape != gt.shape or pred.ndim != 2:
-        raise ValueError(f"frame_metrics: pred {pred.shape} and gt {gt.shape} must be the same [H, W]")
+        raise ValueError(
+            f"frame_metrics: pred {pred.shape} and gt {gt.shape} must be the same [H, W]"
+        )
     pred = pred.astype(bool)
     gt = gt.astype(bool)
     tp = int(np.count_nonzero(pred & gt))
@@ -43,14 +45,18 @@ def frame_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 def sequence_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     """pred, gt [N, H, W] bool -> per-frame metrics averaged over frames, in percent."""
     if pred.shape != gt.shape or pred.ndim != 3:
-        raise ValueError(f"sequence_metrics: pred {pred.shape} and gt {gt.shape} must be the same [N, H, W]")
+        raise ValueError(
+            f"sequence_metrics: pred {pred.shape} and gt {gt.shape} must be the same [N, H, W]"
+        )
     if len(pred) == 0:
         raise ValueError("sequence_metrics: no frames")
     per_frame = [frame_metrics(p, g) for p, g in zip(pred, gt)]
     return {k: 100.0 * float(np.mean([m[k] for m in per_frame])) for k in METRICS}
 
 
-def mean_metrics(per_sequence: Mapping[str, Mapping[str, float]] | Iterable[Mapping[str, float]]) -> dict[str, float]:
+def mean_metrics(
+    per_sequence: Mapping[str, Mapping[str, float]] | Iterable[Mapping[str, float]],
+) -> dict[str, float]:
     """Mean over sequences of per-sequence metrics (already in percent)."""
     items = list(per_sequence.values()) if isinstance(per_sequence, Mapping) else list(per_sequence)
     if not items:

@@ -43,7 +43,9 @@ def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(cin, hidden), nn.GELU(), nn.Linear(hidden, cout))
 
 
-def _masked_softmax_pool(logits: torch.Tensor, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _masked_softmax_pool(
+    logits: torch.Tensor, x: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """logits [B, K, M], x [B, K, D], mask [B, K] -> pooled [B, M, D], assignment [B, K, M]."""
     a = logits.softmax(-1) * mask[..., None]
     pooled = torch.einsum("bkm,bkd->bmd", a, x) / (a.sum(1)[..., None] + 1e-6)
@@ -59,7 +61,9 @@ class SemanticAggregation(nn.Module):
         self.pool = nn.Linear(dim, clusters)
         self.unpool = nn.Linear(dim, clusters)
         self.norm_c = nn.LayerNorm(dim)
-        self.across = nn.Sequential(nn.Linear(clusters, clusters), nn.GELU(), nn.Linear(clusters, clusters))
+        self.across = nn.Sequential(
+            nn.Linear(clusters, clusters), nn.GELU(), nn.Linear(clusters, clusters)
+        )
         self.within = _mlp(dim, 2 * dim, dim)
         self.out = nn.LayerNorm(dim)
 
@@ -86,7 +90,9 @@ class ClusterMixing(nn.Module):
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
 
-    def forward(self, tokens: torch.Tensor, summary: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, tokens: torch.Tensor, summary: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         """tokens [B, L, D] queries; summary [B, K, D] track summaries; mask [B, K] -> update [B, L, D]."""
         s = self.norm_c(summary)
         c, _ = _masked_softmax_pool(self.assign(s), s, mask.to(s.dtype))  # [B, M, D]
@@ -109,7 +115,9 @@ class EncoderLayer(nn.Module):
         b, k, t, d = x.shape
         xt = x.reshape(b * k, t, d)
         kpm = ~vis.reshape(b * k, t)
-        kpm = kpm & kpm.sum(-1, keepdim=True).lt(t)  # padding tracks: attend to everything (ignored later)
+        kpm = kpm & kpm.sum(-1, keepdim=True).lt(
+            t
+        )  # padding tracks: attend to everything (ignored later)
         h = self.norm_t(xt)
         xt = xt + self.time_attn(h, h, h, key_padding_mask=kpm, need_weights=False)[0]
         x = xt.reshape(b, k, t, d)
@@ -147,12 +155,20 @@ class TrajectoryClassifier(nn.Module):
         if cfg.use_aggregation:
             self.sem = SemanticAggregation(cfg.sem_components, cfg.sem_dim, cfg.clusters)
         else:
-            self.sem = nn.Sequential(_mlp(cfg.sem_components, cfg.sem_dim, cfg.sem_dim), nn.LayerNorm(cfg.sem_dim))
+            self.sem = nn.Sequential(
+                _mlp(cfg.sem_components, cfg.sem_dim, cfg.sem_dim), nn.LayerNorm(cfg.sem_dim)
+            )
         self.fuse = nn.Linear(cfg.dim + cfg.sem_dim, cfg.dim)
-        self.encoder = nn.ModuleList(EncoderLayer(cfg.dim, cfg.heads, cfg.clusters, cfg.dropout) for _ in range(cfg.enc_layers))
+        self.encoder = nn.ModuleList(
+            EncoderLayer(cfg.dim, cfg.heads, cfg.clusters, cfg.dropout)
+            for _ in range(cfg.enc_layers)
+        )
         self.pool_norm = nn.LayerNorm(2 * cfg.dim)
         self.pool_proj = nn.Linear(2 * cfg.dim, cfg.dim)
-        self.decoder = nn.ModuleList(DecoderLayer(cfg.dim, cfg.heads, cfg.clusters, cfg.dropout) for _ in range(cfg.dec_layers))
+        self.decoder = nn.ModuleList(
+            DecoderLayer(cfg.dim, cfg.heads, cfg.clusters, cfg.dropout)
+            for _ in range(cfg.dec_layers)
+        )
         self.head = nn.Sequential(nn.LayerNorm(cfg.dim), nn.Linear(cfg.dim, 1))
 
     def forward(
@@ -164,7 +180,12 @@ class TrajectoryClassifier(nn.Module):
     ) -> torch.Tensor:
         """Logits [B, K] that each track is dynamic."""
         b, k, t, c = traj.shape
-        if c != len(CHANNELS) or visible.shape != (b, k, t) or sem.shape[:2] != (b, k) or sem.shape[2] != self.cfg.sem_components:
+        if (
+            c != len(CHANNELS)
+            or visible.shape != (b, k, t)
+            or sem.shape[:2] != (b, k)
+            or sem.shape[2] != self.cfg.sem_components
+        ):
             raise ValueError(
                 f"TrajectoryClassifier: traj {tuple(traj.shape)} must be [B, K, T, {len(CHANNELS)}], visible [B, K, T], "
                 f"sem [B, K, {self.cfg.sem_components}]; got visible {tuple(visible.shape)}, sem {tuple(sem.shape)}"

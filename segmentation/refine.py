@@ -57,7 +57,9 @@ class RefineConfig:
     merge_threshold: float = 2.0  # stop merging regions when their distance exceeds this (chosen on synthetic validation clips)
     colour_scale: float = 12.0  # Lab distance that counts as 1
     semantic_weight: float = 1.0  # weight of (1 - cosine similarity) of semantic features
-    edge_weight: float = 1.0  # weight of the mean Lab gradient along the shared boundary / colour_scale
+    edge_weight: float = (
+        1.0  # weight of the mean Lab gradient along the shared boundary / colour_scale
+    )
     max_region_share: float = 0.25  # regions never grow beyond this share of the image
     # Sam2Segmenter
     sam2_checkpoint: str | None = None
@@ -121,7 +123,9 @@ def refine_masks(
 
     cfg = cfg or RefineConfig()
     if frames.shape[:3] != coarse.shape:
-        raise ValueError(f"refine_masks: frames {frames.shape} and coarse masks {coarse.shape} disagree")
+        raise ValueError(
+            f"refine_masks: frames {frames.shape} and coarse masks {coarse.shape} disagree"
+        )
     if not cfg.enabled:
         return coarse.astype(bool).copy()
     out = np.zeros(coarse.shape, bool)
@@ -133,7 +137,14 @@ def refine_masks(
         else:
             segmenter.set_image(frames[i])
         rng = np.random.default_rng([cfg.seed, i])
-        out[i] = refine_mask(coarse[i], segmenter, beta=cfg.beta, gamma=cfg.gamma, seed=rng, max_queries=cfg.max_queries)
+        out[i] = refine_mask(
+            coarse[i],
+            segmenter,
+            beta=cfg.beta,
+            gamma=cfg.gamma,
+            seed=rng,
+            max_queries=cfg.max_queries,
+        )
     return out
 
 
@@ -152,7 +163,10 @@ def _region_means(labels: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """labels [H, W] int in [0, n), values [H, W, C] -> per-label means [n, C]."""
     flat = labels.ravel()
     counts = np.bincount(flat, minlength=n).astype(np.float64)
-    out = np.stack([np.bincount(flat, values[..., c].ravel(), minlength=n) for c in range(values.shape[-1])], -1)
+    out = np.stack(
+        [np.bincount(flat, values[..., c].ravel(), minlength=n) for c in range(values.shape[-1])],
+        -1,
+    )
     return out / np.maximum(counts, 1)[:, None]
 
 
@@ -188,7 +202,9 @@ def _region_semantics(sp: np.ndarray, features: np.ndarray, n: int) -> np.ndarra
     return sem
 
 
-def _adjacency(sp: np.ndarray, lab: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _adjacency(
+    sp: np.ndarray, lab: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The adjacent superpixel pairs (keys lo * n + hi, sorted), their boundary lengths and the
     Lab gradient summed along each boundary."""
     gx = np.abs(np.diff(lab, axis=1)).sum(-1)  # [H, W-1]
@@ -243,9 +259,7 @@ def _greedy_merge(
         d0 += cfg.semantic_weight * (1.0 - np.einsum("kc,kc->k", semn[ei], semn[ej]))
     d0 += cfg.edge_weight * bsum / np.maximum(blen, 1.0) / cfg.colour_scale
     heap = [
-        (float(d), int(a), int(b), 0, 0)
-        for d, a, b in zip(d0, ei, ej)
-        if d <= cfg.merge_threshold
+        (float(d), int(a), int(b), 0, 0) for d, a, b in zip(d0, ei, ej) if d <= cfg.merge_threshold
     ]
     heapq.heapify(heap)
     parent = np.arange(n)
@@ -318,12 +332,20 @@ class RegionSegmenter:
         from skimage.segmentation import slic
 
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"RegionSegmenter.set_image: expected [H, W, 3] uint8, got {image.shape} {image.dtype}")
+            raise ValueError(
+                f"RegionSegmenter.set_image: expected [H, W, 3] uint8, got {image.shape} {image.dtype}"
+            )
         cfg = self.cfg
         h, w = image.shape[:2]
         lab = lab_image(image)
         n_seg = max(2, (h * w) // max(1, cfg.superpixel_px**2))
-        sp = slic(image, n_segments=n_seg, compactness=cfg.compactness, start_label=0, enforce_connectivity=True)
+        sp = slic(
+            image,
+            n_segments=n_seg,
+            compactness=cfg.compactness,
+            start_label=0,
+            enforce_connectivity=True,
+        )
         sp = np.unique(sp, return_inverse=True)[1].reshape(h, w)
         self.labels = self._merge(sp, lab, features)
 
@@ -379,7 +401,9 @@ class Sam2Segmenter:
             from sam2.build_sam import build_sam2
             from sam2.sam2_image_predictor import SAM2ImagePredictor
         except ImportError as e:
-            raise ImportError("the sam2 refinement backend needs the sam2 package (pip install sam2)") from e
+            raise ImportError(
+                "the sam2 refinement backend needs the sam2 package (pip install sam2)"
+            ) from e
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.predictor = SAM2ImagePredictor(build_sam2(config, checkpoint, device=device))

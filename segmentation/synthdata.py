@@ -31,7 +31,9 @@ from segmentation.features import FeatureConfig, WindowFeatures, window_features
 @dataclass
 class SynthDataConfig:
     num_frames: int = 10  # frames of the window taken from each clip
-    computed_lead_frames: int = 5  # clips with computed tracks start this many frames before the window
+    computed_lead_frames: int = (
+        5  # clips with computed tracks start this many frames before the window
+    )
     grid: tuple[int, int] = (72, 40)  # ground-truth track queries in the reference frame (nx, ny)
     computed_tracks_share: float = 0.5  # clips whose tracks come from recon.tracks.compute_tracks
     estimated_depth_share: float = 0.3  # clips whose depth comes from recon.depth.estimate_depth
@@ -46,7 +48,9 @@ class SynthDataConfig:
     dropout: tuple[float, float] = (0.0, 0.1)  # share of (track, frame) observations dropped
     bleed_share: float = 0.5  # clips with flow bleeding around moving objects
     texture_motion_share: float = 0.2  # clips with a stochastically moving background patch
-    synthetic: dict[str, Any] = field(default_factory=dict)  # overrides for recon.synthetic.SyntheticConfig
+    synthetic: dict[str, Any] = field(
+        default_factory=dict
+    )  # overrides for recon.synthetic.SyntheticConfig
 
 
 @dataclass
@@ -84,7 +88,9 @@ def _random_rotation(rng: np.random.Generator, sigma_rad: float) -> np.ndarray:
     return cv2.Rodrigues(rng.normal(0, sigma_rad, 3))[0]
 
 
-def perturb_cameras(cams: Cameras, rng: np.random.Generator, rot_deg: float, focal_rel: float) -> Cameras:
+def perturb_cameras(
+    cams: Cameras, rng: np.random.Generator, rot_deg: float, focal_rel: float
+) -> Cameras:
     """Rotation noise per frame, translation-direction noise, one focal error for the clip."""
     T = cams.T_cam_world.copy()
     K = cams.K.copy()
@@ -96,19 +102,30 @@ def perturb_cameras(cams: Cameras, rng: np.random.Generator, rot_deg: float, foc
         dR = _random_rotation(rng, np.deg2rad(rot_deg))
         T[i, :3, :3] = dR @ T[i, :3, :3]
         T[i, :3, 3] = dR @ T[i, :3, 3] + rng.normal(0, 0.05 * base + 1e-9, 3)
-    return Cameras(K, T, cams.width, cams.height, list(cams.names), {**cams.info, "perturbed": True})
+    return Cameras(
+        K, T, cams.width, cams.height, list(cams.names), {**cams.info, "perturbed": True}
+    )
 
 
 def rotation_only(cams: Cameras) -> Cameras:
     """The same rotations with every camera centre at the origin."""
     T = cams.T_cam_world.copy()
     T[:, :3, 3] = 0.0
-    return Cameras(cams.K.copy(), T, cams.width, cams.height, list(cams.names), {**cams.info, "rotation_only": True})
+    return Cameras(
+        cams.K.copy(),
+        T,
+        cams.width,
+        cams.height,
+        list(cams.names),
+        {**cams.info, "rotation_only": True},
+    )
 
 
 def _smooth_field(rng: np.random.Generator, shape: tuple[int, int], cells: int) -> np.ndarray:
     h, w = shape
-    small = rng.normal(0, 1, (max(2, cells * h // max(h, w)), max(2, cells * w // max(h, w)))).astype(np.float32)
+    small = rng.normal(
+        0, 1, (max(2, cells * h // max(h, w)), max(2, cells * w // max(h, w)))
+    ).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
@@ -119,7 +136,9 @@ def degrade_depth(depth: np.ndarray, dynamic: np.ndarray, rng: np.random.Generat
     conf = np.zeros_like(out)
     sigma = rng.uniform(0.02, 0.15)
     for t in range(n):
-        err = sigma * _smooth_field(rng, (h, w), int(rng.integers(3, 12))) + 0.3 * sigma * rng.normal(0, 1, (h, w))
+        err = sigma * _smooth_field(
+            rng, (h, w), int(rng.integers(3, 12))
+        ) + 0.3 * sigma * rng.normal(0, 1, (h, w))
         out[t] *= np.exp(err).astype(np.float32)
         c = np.clip(rng.uniform(0.5, 1.0) - np.abs(err) * 2, 0, 1)
         # moving objects: triangulation of a moving point gives a wrong depth
@@ -250,7 +269,14 @@ def make_training_window(
         tracks = noisy_tracks(gt, label_all, ref, rng, cfg, scale)
 
     # cameras
-    cam_src = _choose(rng, {"perturbed": cfg.perturbed_camera_share, "rotation_only": cfg.rotation_only_share, "gt": 1 - cfg.perturbed_camera_share - cfg.rotation_only_share})
+    cam_src = _choose(
+        rng,
+        {
+            "perturbed": cfg.perturbed_camera_share,
+            "rotation_only": cfg.rotation_only_share,
+            "gt": 1 - cfg.perturbed_camera_share - cfg.rotation_only_share,
+        },
+    )
     cams = clip.cameras
     if cam_src == "perturbed":
         cams = perturb_cameras(cams, rng, cfg.rot_noise_deg, cfg.focal_noise)
@@ -271,7 +297,9 @@ def make_training_window(
     if cam_src == "rotation_only":
         # the pan fallback has no usable depth: a far shell of constant depth and low confidence
         depth_src = "shell"
-        depth = Depth(np.full(clip.depth.shape, 100.0, np.float32), np.zeros(clip.depth.shape, np.float32))
+        depth = Depth(
+            np.full(clip.depth.shape, 100.0, np.float32), np.zeros(clip.depth.shape, np.float32)
+        )
     elif depth_src == "estimated":
         estimate_depth = _optional("recon.depth", "estimate_depth")
         depth = estimate_depth(clip.video.frames, cams, None, flows=flows)
@@ -284,7 +312,9 @@ def make_training_window(
 
     sem = None
     if backbone is not None:
-        sem = semantic_maps(backbone, torch.from_numpy(clip.video.frames), stride=feat_cfg.sem_stride).numpy()
+        sem = semantic_maps(
+            backbone, torch.from_numpy(clip.video.frames), stride=feat_cfg.sem_stride
+        ).numpy()
     wf: WindowFeatures = window_features(tracks, cams, depth, sem, start, feat_cfg)
     info = {
         "seed": seed,
@@ -295,4 +325,6 @@ def make_training_window(
         "num_frames": n,
         "dynamic_share": float(label_all[wf.track_ids].mean()) if len(wf) else 0.0,
     }
-    return TrainingWindow(wf.traj, wf.visible, wf.sem, label_all[wf.track_ids], wf.xy, wf.frames, wf.ref, info)
+    return TrainingWindow(
+        wf.traj, wf.visible, wf.sem, label_all[wf.track_ids], wf.xy, wf.frames, wf.ref, info
+    )

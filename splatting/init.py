@@ -20,12 +20,16 @@ class InitConfig:
     static_threshold: float = 0.5  # pixels with static weight below this are not used
     opacity: float = 0.1
     staticness: float = 0.99
-    scale_neighbours: int = 3  # initial scale = scale_factor x RMS distance to this many nearest points
+    scale_neighbours: int = (
+        3  # initial scale = scale_factor x RMS distance to this many nearest points
+    )
     scale_factor: float = 1.0
     sh_degree: int = 3
 
 
-def off_mask(xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
+def off_mask(
+    xyz: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, dynamic: np.ndarray
+) -> np.ndarray:
     """[P] bool: the points that project onto no dynamic pixel of any view (``dynamic`` [V, H, W]).
 
     Sparse structure-from-motion points can sit on moving objects (a feature that moves slowly, or
@@ -60,7 +64,9 @@ def init_from_depth(
     cfg = cfg or InitConfig()
     V, H, W = depth.shape
     if frames.shape[:3] != (V, H, W) or confidence.shape != (V, H, W):
-        raise ValueError(f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree")
+        raise ValueError(
+            f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree"
+        )
     rng = np.random.default_rng(seed)
     s = max(1, cfg.stride)
     usable = depth > 0
@@ -98,7 +104,9 @@ def init_from_depth(
         pts.append(np.asarray(extra_points[0], np.float64))
         cols.append(np.asarray(extra_points[1], np.uint8))
     if not pts:
-        raise ValueError("init_from_depth: no pixel has usable depth (all unknown, low confidence or dynamic)")
+        raise ValueError(
+            "init_from_depth: no pixel has usable depth (all unknown, low confidence or dynamic)"
+        )
     xyz = np.concatenate(pts)
     rgb = np.concatenate(cols)
     if len(xyz) > cfg.max_points:
@@ -118,6 +126,11 @@ def init_from_depth(
     # starting model, and with it the training, then differed between runs.
     log_scales = torch.from_numpy(np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
     return new_params(
-        means, colors, log_scales, log_scales=True,
-        opacity=cfg.opacity, staticness=cfg.staticness, sh_degree=cfg.sh_degree,
+        means,
+        colors,
+        log_scales,
+        log_scales=True,
+        opacity=cfg.opacity,
+        staticness=cfg.staticness,
+        sh_degree=cfg.sh_degree,
     )

@@ -317,10 +317,7 @@ def _slot_inputs(
     keep = (~pad).to(dt)
     stat = _take(staticness, gc) * keep
     d = _take(depths, gc)[:, None]
-    feat = (
-        torch.cat([_take(colors, gc), d, torch.ones_like(d)], dim=1)
-        * keep[:, None]
-    )
+    feat = torch.cat([_take(colors, gc), d, torch.ones_like(d)], dim=1) * keep[:, None]
     return k, mux, muy, stat, feat
 
 
@@ -411,7 +408,9 @@ class _Composite(torch.autograd.Function):
             alpha, one_m, t = _block_transmittance(alpha_u, stat[sl].view(tc, L, 1), s)
             inv_one_m = one_m.reciprocal_()
             w = _block_weights(t, inv_one_m)
-            out.index_copy_(0, tiles, torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w))  # [Tc, C + 2, P]
+            out.index_copy_(
+                0, tiles, torch.bmm(feat[sl].view(tc, L, nf).transpose(1, 2), w)
+            )  # [Tc, C + 2, P]
             if keep:
                 # kept for the backward pass rather than recomputed there: four block-sized
                 # tensors instead of two, and six fewer passes over the block

@@ -293,7 +293,9 @@ def _step(
     if "means" in state.optimizers:
         decay = math.log(cfg.lr_means_final / cfg.lr_means) if cfg.lr_means > 0 else 0.0
         frac = (step - 1) / max(cfg.iterations - 1, 1)
-        state.optimizers["means"].param_groups[0]["lr"] = cfg.lr_means * scale * math.exp(decay * frac)
+        state.optimizers["means"].param_groups[0]["lr"] = (
+            cfg.lr_means * scale * math.exp(decay * frac)
+        )
     if not state.order:
         state.order = torch.randperm(V, generator=state.gen).tolist()
     v = state.order.pop()
@@ -312,7 +314,13 @@ def _step(
             opt.step()
             opt.zero_grad(set_to_none=True)
     strategy.refine(
-        state.params, state.optimizers, state.densify, cfg.densify, step, cfg.iterations, scale,
+        state.params,
+        state.optimizers,
+        state.densify,
+        cfg.densify,
+        step,
+        cfg.iterations,
+        scale,
         state.gen,
     )
     return out, loss.detach(), v
@@ -398,7 +406,9 @@ def train(
         _save(state, ckpt, cfg.iterations, elapsed())
     with torch.no_grad():
         T0 = data.T_cam_world
-        T_final = torch.stack([_pose(state, T0, i, cfg) for i in range(V)]) if cfg.pose_refine else T0
+        T_final = (
+            torch.stack([_pose(state, T0, i, cfg) for i in range(V)]) if cfg.pose_refine else T0
+        )
     wall, cpu = elapsed()
     return TrainResult(
         params={k: v.detach() for k, v in state.params.items()},

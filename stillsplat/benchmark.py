@@ -219,7 +219,9 @@ def run_benchmark(
             jobs, mp_context=mp.get_context("spawn"), initializer=_one_thread
         ) as pool:
             futures = {
-                s.name: pool.submit(run_recon_sequence, s, out / "runs" / s.name, config, overrides, quiet)
+                s.name: pool.submit(
+                    run_recon_sequence, s, out / "runs" / s.name, config, overrides, quiet
+                )
                 for s in specs
             }
             for name, fut in futures.items():

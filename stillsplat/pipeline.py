@@ -217,7 +217,9 @@ class Pipeline:
                 "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
             )
         info = read_json(self.out / "scene.json")
-        if any(info.get(k) != v for k, v in current.items()):  # reused from the scene's old location
+        if any(
+            info.get(k) != v for k, v in current.items()
+        ):  # reused from the scene's old location
             atomic_write_json(self.out / "scene.json", {**info, **current})
         return video
 
@@ -319,9 +321,7 @@ class Pipeline:
         return support
 
     def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
-        fp = fingerprint(
-            "depth", self.fp["cameras"], self.fp["tracks"], to_dict(self.cfg.depth)
-        )
+        fp = fingerprint("depth", self.fp["cameras"], self.fp["tracks"], to_dict(self.cfg.depth))
         self.fp["depth"] = fp
         path = self.out / "depth.npz"
 
@@ -460,7 +460,10 @@ class Pipeline:
             return {
                 "gaussians": int(res.params["means"].shape[0]),
                 "init_gaussians": int(params["means"].shape[0]),
-                "sparse_points": [sparse_kept, len(points.xyz)],  # used, of all (the rest were on dynamic pixels)
+                "sparse_points": [
+                    sparse_kept,
+                    len(points.xyz),
+                ],  # used, of all (the rest were on dynamic pixels)
                 "train_size": [W, H],
                 "train_views": len(ids),
                 "curve": res.curve,

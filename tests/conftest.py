@@ -36,7 +36,9 @@ def pytest_generate_tests(metafunc):
 
 @pytest.fixture(autouse=True)
 def _skip_cuda_without_cuda(request):
-    device = request.node.callspec.params.get("device") if hasattr(request.node, "callspec") else None
+    device = (
+        request.node.callspec.params.get("device") if hasattr(request.node, "callspec") else None
+    )
     if device is not None and device.type == "cuda" and not torch.cuda.is_available():
         pytest.skip("--device cuda: CUDA is not available")
 

@@ -138,9 +138,14 @@ class SyntheticClip:
         queries = np.stack([np.full(xs.size, n // 2), xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
         tracks, obj = _track(self.world, self.cameras, queries.astype(np.float64))
         keep = tracks.visible.sum(0) >= max(2, int(np.ceil(min_share * n)))
-        near = float(np.percentile(self.depth[self.depth > 0], 1)) if (self.depth > 0).any() else 1.0
+        near = (
+            float(np.percentile(self.depth[self.depth > 0], 1)) if (self.depth > 0).any() else 1.0
+        )
         rms = static_point_residual(
-            tracks.xy[:, keep], tracks.visible[:, keep], self.cameras.K, self.cameras.T_cam_world,
+            tracks.xy[:, keep],
+            tracks.visible[:, keep],
+            self.cameras.K,
+            self.cameras.T_cam_world,
             min_depth=0.5 * near,
         )
         out: list[float | None] = []

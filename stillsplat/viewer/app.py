@@ -193,7 +193,11 @@ class Viewer:
 
     def _quiet(self) -> contextlib.AbstractContextManager:
         """viser prints its banner and stop message whatever ``verbose`` says: swallow them when quiet."""
-        return contextlib.nullcontext() if self.config.verbose else contextlib.redirect_stdout(io.StringIO())
+        return (
+            contextlib.nullcontext()
+            if self.config.verbose
+            else contextlib.redirect_stdout(io.StringIO())
+        )
 
     # -- scene ---------------------------------------------------------------------------------
 

@@ -65,7 +65,9 @@ def test_demo_small(tmp_path):
     assert metrics["static_psnr_vs_truth"] == pytest.approx(np.mean(psnrs), abs=2e-3)
     assert metrics["static_psnr_vs_truth_seen"] >= metrics["static_psnr_vs_truth"] - 1e-3
     assert 0 < metrics["never_seen_fraction"] < 0.5
-    errors = camera_errors(Cameras.load(out / "cameras.json"), Cameras.load(out / "input/gt/cameras.json"))
+    errors = camera_errors(
+        Cameras.load(out / "cameras.json"), Cameras.load(out / "input/gt/cameras.json")
+    )
     for k in ("rot_err_deg_median", "rot_err_deg_max", "focal_err_rel"):
         assert metrics["cameras_vs_truth"][k] == pytest.approx(errors[k], abs=1e-4), k
     assert all(o["speed_px"] > 0 for o in metrics["demo"]["objects"])
@@ -78,7 +80,15 @@ def test_demo_small(tmp_path):
 def test_training_seed_varies_the_training_alone(tmp_path):
     outs = [tmp_path / "a", tmp_path / "b"]
     for out, seed in zip(outs, (0, 1)):
-        res = run(*TINY_DEMO, "--set", "splat.train.iterations=5", "--set", f"splat.train.seed={seed}", "--out", out)
+        res = run(
+            *TINY_DEMO,
+            "--set",
+            "splat.train.iterations=5",
+            "--set",
+            f"splat.train.seed={seed}",
+            "--out",
+            out,
+        )
         assert res.returncode == 0, res.stderr
     a, b = outs
     assert (a / "input" / "demo.json").read_text() == (b / "input" / "demo.json").read_text()
@@ -118,7 +128,9 @@ def test_each_sequence_of_a_davis_root_gets_its_own_default_folder(tmp_path):
         folder = tmp_path / "DAVIS" / "JPEGImages" / "480p" / seq
         folder.mkdir(parents=True)
         for i in range(2):
-            cv2.imwrite(str(folder / f"{i:05d}.jpg"), rng.integers(0, 256, (24, 32, 3), dtype=np.uint8))
+            cv2.imwrite(
+                str(folder / f"{i:05d}.jpg"), rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+            )
     for seq in ("a", "b"):
         # no Annotations: --masks gt stops after the frames stage, in the sequence's own folder
         r = run("DAVIS", "--quiet", "--masks", "gt", "--set", f"scene.sequence={seq}", cwd=tmp_path)

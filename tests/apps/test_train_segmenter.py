@@ -1,4 +1,3 @@
-
 """The classifier-training command line: a tiny training run, then --validate-only on its weights."""
 
 import json

@@ -17,7 +17,9 @@ from stillsplat.viewer.load import ViewerConfig, camera_pose, load_viewer_scene
 
 APP = Path(__file__).resolve().parents[2] / "apps" / "view.py"
 BROWSER_MISSING = browser.unavailable_reason()
-needs_browser = pytest.mark.skipif(BROWSER_MISSING is not None, reason=f"browser test skipped: {BROWSER_MISSING}")
+needs_browser = pytest.mark.skipif(
+    BROWSER_MISSING is not None, reason=f"browser test skipped: {BROWSER_MISSING}"
+)
 
 
 def load_app():
@@ -32,7 +34,9 @@ def load_app():
 
 
 def test_help_explains_the_options():
-    out = subprocess.run([sys.executable, str(APP), "--help"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, str(APP), "--help"], capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     for option in ("--host", "--port", "--max-splats", "--screenshot", "127.0.0.1", "staticness"):
         assert option in out.stdout
@@ -55,8 +59,18 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_frustum_images_need_the_files(tmp_path):
-    save_ply(new_params(torch.randn(100, 3), torch.rand(100, 3), torch.full((100, 3), 0.05)), tmp_path / "g.ply")
-    args = [str(tmp_path / "g.ply"), "--port", str(browser.free_port()), "--quiet", "--frustum-images", "render"]
+    save_ply(
+        new_params(torch.randn(100, 3), torch.rand(100, 3), torch.full((100, 3), 0.05)),
+        tmp_path / "g.ply",
+    )
+    args = [
+        str(tmp_path / "g.ply"),
+        "--port",
+        str(browser.free_port()),
+        "--quiet",
+        "--frustum-images",
+        "render",
+    ]
     with pytest.raises(SystemExit, match="available: \\['none'\\]"):
         load_app().main(args)
 
@@ -116,7 +130,9 @@ def test_viewer_in_headless_chromium(browser_out):
         # (wait for a frame that has both: the first frame with magenta can be a partial one)
         full = browser.coverage(static) - 0.01
         both = browser.wait_for_render(
-            client, check=lambda r: magenta_share(r) > 0.005 and browser.coverage(r) >= full, timeout_s=60
+            client,
+            check=lambda r: magenta_share(r) > 0.005 and browser.coverage(r) >= full,
+            timeout_s=60,
         )
         assert magenta_share(both) > 0.005  # the figure covers about 1.5% of this view
         assert browser.coverage(both) >= full
@@ -129,7 +145,11 @@ def test_viewer_in_headless_chromium(browser_out):
         x, y = frustum_pixel(viewer, client, 0)
         page.mouse.click(x, y)
         _, C0 = camera_pose(scene.cameras, 0)
-        wait_until(lambda: np.linalg.norm(client.camera.position - C0) < 1e-3 * scene.radius, 30, "the camera move")
+        wait_until(
+            lambda: np.linalg.norm(client.camera.position - C0) < 1e-3 * scene.radius,
+            30,
+            "the camera move",
+        )
         assert viewer.frame.value == 0
 
 
@@ -139,7 +159,15 @@ def test_screenshot_command(browser_out, tmp_path):
     import cv2
 
     png = tmp_path / "viewer.png"
-    args = [str(browser_out), "--screenshot", str(png), "--size", "900x560", "--show-dynamic", "--quiet"]
+    args = [
+        str(browser_out),
+        "--screenshot",
+        str(png),
+        "--size",
+        "900x560",
+        "--show-dynamic",
+        "--quiet",
+    ]
     assert load_app().main([*args, "--timeout", "120"]) == 0
     img = cv2.imread(str(png))
     assert img is not None and img.shape == (560, 900, 3)

@@ -84,7 +84,11 @@ def test_remove_leftovers_of_killed_writers(tmp_path):
         k.parent.mkdir(exist_ok=True)
         k.write_bytes(b"kept")
     removed = remove_leftovers(tmp_path)
-    assert {p.name for p in removed} == {".train-ab.pt.x1y2z3w4.tmp", ".renders.k3j4_5l6.tmp", ".masks.old"}
+    assert {p.name for p in removed} == {
+        ".train-ab.pt.x1y2z3w4.tmp",
+        ".renders.k3j4_5l6.tmp",
+        ".masks.old",
+    }
     assert sorted(p for p in tmp_path.rglob("*") if p.is_file()) == sorted(keep)
     assert remove_leftovers(tmp_path) == [] and remove_leftovers(tmp_path / "absent") == []
     # the real writers' names match (which is why no other process may write there meanwhile)

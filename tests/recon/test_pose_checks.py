@@ -114,7 +114,9 @@ def test_track_support_tells_poses_that_leave_out_the_parallax():
     xy[:, :40] += np.arange(n)[:, None, None] * np.array([0.0, 3.0])
     good = track_support(xy, vis, Ks, T, min_depth=1.0)
     assert good["fundamental"] == pytest.approx(0.9, abs=0.03)
-    assert good["cameras"] == pytest.approx(good["fundamental"], abs=0.03) and len(good["pairs"]) >= 2
+    assert (
+        good["cameras"] == pytest.approx(good["fundamental"], abs=0.03) and len(good["pairs"]) >= 2
+    )
     # the same clip seen through a rotation-only model: most of the parallax is left unexplained
     rot_only = T.copy()
     rot_only[:, :3, 3] = 0

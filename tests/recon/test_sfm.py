@@ -18,7 +18,6 @@ def _video(n=4, h=32, w=48):
     return Video(np.zeros((n, h, w, 3), np.uint8), [f"{i}.png" for i in range(n)])
 
 
-
 def test_bad_input_errors():
     v = _video()
     with pytest.raises(ValueError, match="masks .* must match frames"):
@@ -146,8 +145,16 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
     from recon.synthetic import make_clip
 
     clip = make_clip(
-        1, camera_motion="orbit", num_frames=12, photo_prob=1.0, focal_range=(0.6, 1.0),
-        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0, width=240, height=144,
+        1,
+        camera_motion="orbit",
+        num_frames=12,
+        photo_prob=1.0,
+        focal_range=(0.6, 1.0),
+        object_size_range=(0.1, 0.3),
+        num_objects=1,
+        jitter_prob=0.0,
+        width=240,
+        height=144,
     )
     cfg = CameraConfig(
         num_threads=1, paths=("incremental", "rotation_only"), incremental_seeds=1, min_points=10**6
@@ -171,8 +178,16 @@ def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     from recon.types import Tracks
 
     clip = make_clip(
-        1, camera_motion="orbit", num_frames=10, photo_prob=1.0, focal_range=(0.6, 1.0),
-        object_size_range=(0.1, 0.3), num_objects=1, jitter_prob=0.0, width=240, height=144,
+        1,
+        camera_motion="orbit",
+        num_frames=10,
+        photo_prob=1.0,
+        focal_range=(0.6, 1.0),
+        object_size_range=(0.1, 0.3),
+        num_objects=1,
+        jitter_prob=0.0,
+        width=240,
+        height=144,
     )
     ys, xs = np.mgrid[1:144:3, 1:240:3]
     queries = np.concatenate(
@@ -180,12 +195,19 @@ def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     )
     tracks, _ = clip.gt_tracks(queries.astype(float))
     cfg = CameraConfig(
-        num_threads=1, max_features=40, sift_low_peak_threshold=0.0067, incremental_seeds=1,
-        paths=("incremental", "rotation_only"), min_points=300, track_keypoints=1500,
+        num_threads=1,
+        max_features=40,
+        sift_low_peak_threshold=0.0067,
+        incremental_seeds=1,
+        paths=("incremental", "rotation_only"),
+        min_points=300,
+        track_keypoints=1500,
     )
     cams, _ = estimate_cameras(clip.video, cfg, tracks=Tracks(tracks.xy, tracks.visible))
     assert cams.info["path"] == "tracks_fixed_focal", cams.info["attempts"]
-    assert cams.info["attempts"][0]["path"] == "incremental" and not cams.info["attempts"][0]["passed"]
+    assert (
+        cams.info["attempts"][0]["path"] == "incremental" and not cams.info["attempts"][0]["passed"]
+    )
     assert cams.info["track_keypoints"]["tracks"] == 1500
     support = cams.info["attempts"][-1]["track_support"]
     assert support["fundamental"] - support["cameras"] <= cfg.track_path_max_gap

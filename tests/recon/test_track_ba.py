@@ -119,7 +119,10 @@ def test_estimate_cameras_refines_sfm_paths_given_tracks():
     assert "track_ba" not in plain.info and len(pts0) == 0
     assert refined.info["track_ba"]["accepted"] and len(pts) > 100
     gt = _orbit()
-    assert camera_errors(refined, gt)["rot_err_deg_max"] < 0.2 * camera_errors(plain, gt)["rot_err_deg_max"]
+    assert (
+        camera_errors(refined, gt)["rot_err_deg_max"]
+        < 0.2 * camera_errors(plain, gt)["rot_err_deg_max"]
+    )
     off = CameraConfig(backend="test-bas-relief", track_ba=TrackBAConfig(enabled=False))
     same, _ = estimate_cameras(video, off, tracks=tracks)
     assert np.allclose(same.T_cam_world, plain.T_cam_world)
@@ -139,4 +142,7 @@ def test_refinement_reports_how_much_more_of_the_tracks_it_explains():
     assert info["accepted"], info
     before, after = info["inlier_share"]
     assert after > before + TrackBAConfig().min_inlier_gain and after > 0.8
-    assert camera_errors(new, gt)["tdir_err_deg_median"] < 0.5 * camera_errors(bad, gt)["tdir_err_deg_median"]
+    assert (
+        camera_errors(new, gt)["tdir_err_deg_median"]
+        < 0.5 * camera_errors(bad, gt)["tdir_err_deg_median"]
+    )

@@ -151,7 +151,9 @@ def test_masks_at_tracks_reads_the_pixel_under_each_visible_position():
     masks = np.zeros((2, 4, 5), bool)
     masks[0, 1, 2] = True
     masks[1, 3, 4] = True
-    xy = np.array([[[2.9, 1.2], [2.5, 1.5], [np.nan, np.nan]], [[9.0, 7.0], [-3.0, 1.0], [4.5, 3.5]]])
+    xy = np.array(
+        [[[2.9, 1.2], [2.5, 1.5], [np.nan, np.nan]], [[9.0, 7.0], [-3.0, 1.0], [4.5, 3.5]]]
+    )
     visible = np.array([[True, False, True], [True, True, True]])
     out = masks_at_tracks(masks, xy, visible)
     # frame 0: on the pixel; the same pixel but not visible; NaN reads pixel (0, 0)

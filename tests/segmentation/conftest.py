@@ -27,7 +27,10 @@ def make_scene(
 ):
     """Returns (tracks, cameras, depth, dynamic [K] bool)."""
     rng = np.random.default_rng(seed)
-    static = np.stack([rng.uniform(-4, 4, n_static), rng.uniform(-3, 3, n_static), rng.uniform(5, 12, n_static)], -1)
+    static = np.stack(
+        [rng.uniform(-4, 4, n_static), rng.uniform(-3, 3, n_static), rng.uniform(5, 12, n_static)],
+        -1,
+    )
     centre = np.array([0.0, 0.5, 6.0])
     cluster = centre + rng.normal(0, 0.4, (n_dynamic, 3))
     W, H = round(width * image_scale), round(height * image_scale)
@@ -50,7 +53,9 @@ def make_scene(
     xy = np.stack(xys).astype(np.float32)
     z = np.stack(deps)
     m = image_scale  # margin, proportional to the image size
-    visible = (xy[..., 0] > m) & (xy[..., 0] < W - m) & (xy[..., 1] > m) & (xy[..., 1] < H - m) & (z > 0)
+    visible = (
+        (xy[..., 0] > m) & (xy[..., 0] < W - m) & (xy[..., 1] > m) & (xy[..., 1] < H - m) & (z > 0)
+    )
     depth = np.zeros((n, H, W), np.float32)
     r = max(1, round(2 * image_scale))
     for t in range(n):
@@ -64,7 +69,12 @@ def make_scene(
     cams = Cameras(np.stack(Ks), T_all, W, H)
     dyn = np.zeros(len(xy[0]), bool)
     dyn[n_static:] = True
-    return Tracks(xy, visible), cams, Depth(depth * world_scale, (depth > 0).astype(np.float32)), dyn
+    return (
+        Tracks(xy, visible),
+        cams,
+        Depth(depth * world_scale, (depth > 0).astype(np.float32)),
+        dyn,
+    )
 
 
 @pytest.fixture

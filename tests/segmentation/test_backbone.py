@@ -52,7 +52,9 @@ def test_feature_map_shapes(lite0):
 
 
 def test_semantic_maps_from_uint8_frames(lite0):
-    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (3, 50, 70, 3), dtype=np.uint8))
+    frames = torch.from_numpy(
+        np.random.default_rng(0).integers(0, 255, (3, 50, 70, 3), dtype=np.uint8)
+    )
     maps = semantic_maps(lite0, frames, stride=8, batch=2)
     assert maps.shape == (3, sum(lite0.channels), 7, 9)
     # each scale is unit length per pixel

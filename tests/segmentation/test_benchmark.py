@@ -9,7 +9,11 @@ import pytest
 from segmentation import benchmark
 from segmentation.benchmark import overlay, upsample_masks, write_mask_report
 
-DAVIS = Path(os.environ.get("DAVIS_ROOT", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"))
+DAVIS = Path(
+    os.environ.get(
+        "DAVIS_ROOT", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "davis2016"
+    )
+)
 
 
 def test_upsample_and_overlay():
@@ -29,7 +33,9 @@ def test_upsample_and_overlay():
 def test_report_table(tmp_path):
     m = {"acc": 90.0, "iou": 50.0, "pre": 60.0, "rec": 70.0}
     res = {
-        "sequences": {"a": {"frames": 5, "coarse": m, "refined": m, "baseline": m, "masks_cpu_s_per_50": 12.0}},
+        "sequences": {
+            "a": {"frames": 5, "coarse": m, "refined": m, "baseline": m, "masks_cpu_s_per_50": 12.0}
+        },
         "mean": {"coarse": m, "refined": m, "baseline": m},
         "masks_cpu_s_per_50_mean": 12.0,
         "geometry_note": "test",
@@ -37,7 +43,11 @@ def test_report_table(tmp_path):
     }
     write_mask_report(tmp_path / "report.md", res)
     text = (tmp_path / "report.md").read_text()
-    assert "| a | 5 | 90.0 | 50.0 | 60.0 | 70.0 |" in text and "**mean**" in text and "a_00000.jpg" in text
+    assert (
+        "| a | 5 | 90.0 | 50.0 | 60.0 | 70.0 |" in text
+        and "**mean**" in text
+        and "a_00000.jpg" in text
+    )
 
 
 def test_arguments_and_bad_root(tmp_path):
@@ -56,8 +66,21 @@ def test_benchmark_runs_on_a_short_davis_clip(tmp_path):
     p = argparse.ArgumentParser()
     benchmark.add_arguments(p)
     out = tmp_path / "masks"
-    args = p.parse_args(["--davis-root", str(DAVIS), "--sequences", "car-shadow", "--out", str(out), "--quiet",
-                         "--set", "max_frames=8", "--set", "overlays=1"])
+    args = p.parse_args(
+        [
+            "--davis-root",
+            str(DAVIS),
+            "--sequences",
+            "car-shadow",
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "max_frames=8",
+            "--set",
+            "overlays=1",
+        ]
+    )
     benchmark.run(args)
     res = json.loads((out / "results.json").read_text())
     for kind in ("coarse", "refined", "baseline"):

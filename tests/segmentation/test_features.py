@@ -83,7 +83,9 @@ def test_features_do_not_depend_on_image_size(scene):
     b = window_features(*scene(image_scale=2.0)[:3], None, 0)
     assert np.array_equal(a.track_ids, b.track_ids)
     diff = np.abs(a.traj - b.traj)
-    depth_based = [CH[c] for c in ("logd", "dlogd", "res_dep", "res_dep_rel", "dep_incons", "base_ref")]
+    depth_based = [
+        CH[c] for c in ("logd", "dlogd", "res_dep", "res_dep_rel", "dep_incons", "base_ref")
+    ]
     other = [i for i in range(len(CHANNELS)) if i not in depth_based]
     # channels that do not use the depth maps agree exactly
     assert diff[..., other].max() < 1e-3, {CHANNELS[i]: float(diff[..., i].max()) for i in other}
@@ -111,5 +113,8 @@ def test_dense_tracks_are_thinned_evenly(scene):
     assert 250 < len(wf) <= 400
     # the kept tracks cover the frame: every quadrant holds a fair share
     p = wf.xy[:, wf.ref]
-    quads = [(p[:, 0] < cams.width / 2) & (p[:, 1] < cams.height / 2), (p[:, 0] >= cams.width / 2) & (p[:, 1] >= cams.height / 2)]
+    quads = [
+        (p[:, 0] < cams.width / 2) & (p[:, 1] < cams.height / 2),
+        (p[:, 0] >= cams.width / 2) & (p[:, 1] >= cams.height / 2),
+    ]
     assert all(q.sum() > 0.1 * len(wf) for q in quads)

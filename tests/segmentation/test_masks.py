@@ -1,4 +1,3 @@
-
 import cv2
 import numpy as np
 import pytest
@@ -49,7 +48,15 @@ def test_coarse_probabilities_interpolate_between_tracks():
 def test_coarse_probabilities_are_zero_far_from_tracks():
     wf, p = _grid_window(lambda xy: np.ones(len(xy)))
     keep = wf.xy[:, 0, 0] < 20
-    wf = WindowFeatures(wf.frames, wf.ref, wf.track_ids[keep], wf.xy[keep], wf.visible[keep], wf.traj[keep], wf.sem[keep])
+    wf = WindowFeatures(
+        wf.frames,
+        wf.ref,
+        wf.track_ids[keep],
+        wf.xy[keep],
+        wf.visible[keep],
+        wf.traj[keep],
+        wf.sem[keep],
+    )
     out = coarse_probabilities([wf], [p[keep]], 2, 40, 60, sigma=2.0)
     assert out[0, :, :18].min() > 0.99
     assert out[0, :, 35:].max() == 0.0
@@ -60,7 +67,15 @@ def test_edge_aware_splat_stops_at_colour_edges():
     # the image is red up to x = 24 and blue beyond
     wf, p = _grid_window(lambda xy: (xy[:, 0] < 20).astype(float))
     keep = (wf.xy[:, 0, 0] < 20) | (wf.xy[:, 0, 0] > 40)
-    wf = WindowFeatures(wf.frames, wf.ref, wf.track_ids[keep], wf.xy[keep], wf.visible[keep], wf.traj[keep], wf.sem[keep])
+    wf = WindowFeatures(
+        wf.frames,
+        wf.ref,
+        wf.track_ids[keep],
+        wf.xy[keep],
+        wf.visible[keep],
+        wf.traj[keep],
+        wf.sem[keep],
+    )
     guide = np.zeros((2, 40, 60, 3), np.uint8)
     guide[..., :24, :] = (200, 30, 30)
     guide[..., 24:, :] = (30, 30, 200)
@@ -148,7 +163,9 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     masks = segment_video(video, tracks, cams, depth, cfg, model=model)
     assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
     assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
-    assert np.all(masks.final[masks.coarse > cfg.threshold])  # refinement only adds to the coarse mask
+    assert np.all(
+        masks.final[masks.coarse > cfg.threshold]
+    )  # refinement only adds to the coarse mask
     with pytest.raises(ValueError, match="frames"):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 
@@ -170,7 +187,14 @@ def test_tracks_per_window_limits_the_classified_tracks(scene, monkeypatch):
     monkeypatch.setattr(masks_mod, "classify_windows", spy)
     base = SegmentationConfig(features=FeatureConfig(window=8))
     segment_video(video, tracks, cams, depth, base, model=model)
-    segment_video(video, tracks, cams, depth, SegmentationConfig(features=FeatureConfig(window=8), tracks_per_window=50), model=model)
+    segment_video(
+        video,
+        tracks,
+        cams,
+        depth,
+        SegmentationConfig(features=FeatureConfig(window=8), tracks_per_window=50),
+        model=model,
+    )
     assert sizes[0] > 100 and 30 <= sizes[1] <= 50, sizes
 
 
@@ -187,6 +211,10 @@ def test_classify_windows_splits_large_windows(scene):
     wf = wins[0]
     for s in range(0, len(wf), 50):
         with torch.no_grad():
-            logits = model(*(torch.from_numpy(a[s : s + 50])[None] for a in (wf.traj, wf.visible, wf.sem)))
+            logits = model(
+                *(torch.from_numpy(a[s : s + 50])[None] for a in (wf.traj, wf.visible, wf.sem))
+            )
         assert np.allclose(split[0][s : s + 50], torch.sigmoid(logits[0]).numpy(), atol=1e-6)
-    assert not np.allclose(split[0], whole[0], atol=1e-4)  # the tracks of a call attend to each other
+    assert not np.allclose(
+        split[0], whole[0], atol=1e-4
+    )  # the tracks of a call attend to each other

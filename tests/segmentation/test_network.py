@@ -55,7 +55,9 @@ def test_tracks_are_mixed_along_time_and_across_tracks():
 @pytest.mark.parametrize("switch,group", [("use_camera", "camera"), ("use_geometry", "geometry")])
 def test_ablation_switches_ignore_their_channels(switch, group):
     torch.manual_seed(0)
-    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16, **{switch: False})).eval()
+    model = TrajectoryClassifier(
+        NetworkConfig(dim=32, clusters=4, sem_dim=16, **{switch: False})
+    ).eval()
     traj, vis, sem = _inputs()
     changed = traj.clone()
     changed[..., [CH[c] for c in CHANNEL_GROUPS[group]]] = 7.0
@@ -65,12 +67,16 @@ def test_ablation_switches_ignore_their_channels(switch, group):
 
 
 def test_no_aggregation_variant_and_gradients():
-    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16, use_aggregation=False))
+    model = TrajectoryClassifier(
+        NetworkConfig(dim=32, clusters=4, sem_dim=16, use_aggregation=False)
+    )
     traj, vis, sem = _inputs()
     out = model(traj, vis, sem)
     out.sum().backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
-    assert count_parameters(model) < count_parameters(TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)))
+    assert count_parameters(model) < count_parameters(
+        TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16))
+    )
 
 
 def test_bad_shapes_raise():

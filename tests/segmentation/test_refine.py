@@ -86,7 +86,7 @@ def test_final_contains_coarse_and_is_seeded():
 
 def test_partition_shortcut_gives_the_same_result():
     rng = np.random.default_rng(1)
-    labels = (rng.integers(0, 4, (6, 8)).repeat(3, 0).repeat(3, 1))  # 18 x 24 blocky regions
+    labels = rng.integers(0, 4, (6, 8)).repeat(3, 0).repeat(3, 1)  # 18 x 24 blocky regions
     coarse = rng.random(labels.shape) > 0.6
     slow = refine_mask(coarse, LabelSegmenter(labels, partition=False), seed=0)
     fast_seg = LabelSegmenter(labels, partition=True)
@@ -163,7 +163,9 @@ def test_region_segmenter_errors():
 
 
 def test_sam2_backend_requires_package_and_checkpoint(tmp_path):
-    cfg = RefineConfig(backend="sam2", sam2_checkpoint=str(tmp_path / "missing.pt"), sam2_config="x.yaml")
+    cfg = RefineConfig(
+        backend="sam2", sam2_checkpoint=str(tmp_path / "missing.pt"), sam2_config="x.yaml"
+    )
     assert not sam2_available(cfg)
     with pytest.raises(ValueError, match="sam2"):
         build_segmenter(cfg)
@@ -215,10 +217,16 @@ def stub_sam2(monkeypatch):
     built = []
     pkg = types.ModuleType("sam2")
     build = types.ModuleType("sam2.build_sam")
-    build.build_sam2 = lambda config, checkpoint, device=None: built.append((config, checkpoint, device)) or "model"
+    build.build_sam2 = lambda config, checkpoint, device=None: (
+        built.append((config, checkpoint, device)) or "model"
+    )
     pred = types.ModuleType("sam2.sam2_image_predictor")
     pred.SAM2ImagePredictor = _StubPredictor
-    for name, module in (("sam2", pkg), ("sam2.build_sam", build), ("sam2.sam2_image_predictor", pred)):
+    for name, module in (
+        ("sam2", pkg),
+        ("sam2.build_sam", build),
+        ("sam2.sam2_image_predictor", pred),
+    ):
         monkeypatch.setitem(sys.modules, name, module)
     _StubPredictor.calls = []
     return built

@@ -20,29 +20,42 @@ def test_training_window_from_a_synthetic_clip():
     assert 0.0 < w.label.mean() < 1.0
     assert w.info["seed"] == 3 and w.info["tracks"] == "gt"
     again = make_training_window(3, cfg, FeatureConfig(), backbone=None)
-    assert np.array_equal(w.traj, again.traj) and np.array_equal(w.label, again.label)  # deterministic
+    assert np.array_equal(w.traj, again.traj) and np.array_equal(
+        w.label, again.label
+    )  # deterministic
 
 
 def test_noise_models(scene):
     tracks, cams, depth, dyn = scene()
     rng = np.random.default_rng(0)
-    cfg = SynthDataConfig(bleed_share=1.0, texture_motion_share=1.0, jitter_px=(0.5, 0.5), dropout=(0.1, 0.1))
+    cfg = SynthDataConfig(
+        bleed_share=1.0, texture_motion_share=1.0, jitter_px=(0.5, 0.5), dropout=(0.1, 0.1)
+    )
     noisy = noisy_tracks(tracks, dyn, 5, rng, cfg, 1.0)
     assert noisy.xy.shape == tracks.xy.shape
     assert np.allclose(noisy.xy[5], tracks.xy[5])  # the reference frame is exact
     err = np.linalg.norm(noisy.xy - tracks.xy, axis=-1)[tracks.visible]
     assert 0.1 < np.median(err) < 3.0
-    assert np.array_equal(noisy.visible[5], tracks.visible[5]) and noisy.visible.sum() < tracks.visible.sum()
+    assert (
+        np.array_equal(noisy.visible[5], tracks.visible[5])
+        and noisy.visible.sum() < tracks.visible.sum()
+    )
 
     pert = perturb_cameras(cams, rng, 0.5, 0.1)
     assert not np.allclose(pert.K, cams.K) and pert.info["perturbed"]
     rot = rotation_only(cams)
-    assert np.allclose(rot.T_cam_world[:, :3, 3], 0) and np.allclose(rot.T_cam_world[:, :3, :3], cams.T_cam_world[:, :3, :3])
+    assert np.allclose(rot.T_cam_world[:, :3, 3], 0) and np.allclose(
+        rot.T_cam_world[:, :3, :3], cams.T_cam_world[:, :3, :3]
+    )
 
     dyn_px = np.zeros(depth.depth.shape, bool)
     dyn_px[:, :20, :20] = True
     d = degrade_depth(depth.depth, dyn_px, rng)
-    assert d.depth.shape == depth.depth.shape and (d.confidence >= 0).all() and (d.confidence <= 1).all()
+    assert (
+        d.depth.shape == depth.depth.shape
+        and (d.confidence >= 0).all()
+        and (d.confidence <= 1).all()
+    )
     assert d.confidence[dyn_px].mean() < d.confidence[~dyn_px & (d.depth > 0)].mean()
 
 

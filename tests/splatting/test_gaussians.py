@@ -113,7 +113,10 @@ def test_sh_degree0_is_dc_and_higher_bands_vary_with_direction():
 
 def test_sh_basis_is_orthonormal_on_the_sphere():
     # real SH: the integral of Y_i Y_j over the sphere is delta_ij (checks the band constants)
-    d = torch.nn.functional.normalize(torch.randn(400_000, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)), dim=-1)
+    d = torch.nn.functional.normalize(
+        torch.randn(400_000, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)),
+        dim=-1,
+    )
     Y = sh_basis(d, 3)
     gram = 4 * np.pi * (Y.T @ Y) / len(d)
     assert Y.shape == (len(d), 16)
@@ -132,4 +135,11 @@ def test_eval_sh_is_linear_in_the_coefficients_of_the_bands_used():
         other = coeffs.clone()
         other[:, b:] += 1.0
         assert torch.allclose(eval_sh(other, d, degree), eval_sh(coeffs, d, degree))
-        assert torch.allclose(colors_from_sh(p, torch.tensor([0.0, 0.0, -3.0]), degree), eval_sh(coeffs, torch.nn.functional.normalize(p["means"] - torch.tensor([0.0, 0.0, -3.0]), dim=-1), degree))
+        assert torch.allclose(
+            colors_from_sh(p, torch.tensor([0.0, 0.0, -3.0]), degree),
+            eval_sh(
+                coeffs,
+                torch.nn.functional.normalize(p["means"] - torch.tensor([0.0, 0.0, -3.0]), dim=-1),
+                degree,
+            ),
+        )

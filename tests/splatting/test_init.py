@@ -70,4 +70,6 @@ def test_initial_scales_are_the_rms_neighbour_spacing_with_its_log_taken_in_floa
     assert p["means"].shape == (60 * 80, 3)
     assert np.array_equal(p["means"].numpy(), xyz.astype(np.float32))
     # bit for bit: the log is taken in numpy in float64 (torch's threaded CPU log is not used)
-    assert np.array_equal(p["scales"].numpy(), np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32))
+    assert np.array_equal(
+        p["scales"].numpy(), np.repeat(np.log(d)[:, None], 3, axis=1).astype(np.float32)
+    )

@@ -72,5 +72,7 @@ def test_photometric_loss_gradcheck_float64(device):
 
 def test_photometric_loss_follows_the_device(device):
     a = torch.rand(12, 12, 3, device=device)
-    loss = photometric_loss(a, torch.rand(12, 12, 3, device=device), torch.ones(12, 12, device=device))
+    loss = photometric_loss(
+        a, torch.rand(12, 12, 3, device=device), torch.ones(12, 12, device=device)
+    )
     assert loss.device.type == device.type and loss.shape == ()

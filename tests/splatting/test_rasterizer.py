@@ -63,7 +63,11 @@ def loss_of(color, alpha, depth_accum, target):
 
 def compare(scene, settings=RasterSettings(), background=None, grad_tol=1e-3, fwd_tol=1e-4):
     dtype, device = scene["means"].dtype, scene["means"].device
-    bg = torch.tensor([0.2, 0.5, 0.9], dtype=dtype, device=device) if background is None else background
+    bg = (
+        torch.tensor([0.2, 0.5, 0.9], dtype=dtype, device=device)
+        if background is None
+        else background
+    )
     fast_in, ref_in = with_grad(scene), with_grad(scene)
     out = rasterize(**fast_in, background=bg, settings=settings)
     ref = rasterize_dense(**ref_in, background=bg)
@@ -261,10 +265,14 @@ def test_tile_test_minimum_over_a_rectangle_matches_dense_sampling():
         X, Y = (fixed, free) if vertical else (free, fixed)
         return a * X * X + 2 * b * X * Y + c * Y * Y
 
-    four = torch.stack(
-        [edge_min(x, Y0, Y1, True) for x in (X0, X1)]
-        + [edge_min(y, X0, X1, False) for y in (Y0, Y1)]
-    ).min(0).values[outside]
+    four = (
+        torch.stack(
+            [edge_min(x, Y0, Y1, True) for x in (X0, X1)]
+            + [edge_min(y, X0, X1, False) for y in (Y0, Y1)]
+        )
+        .min(0)
+        .values[outside]
+    )
     assert outside.sum() > 700
     assert torch.allclose(got, four, rtol=1e-12, atol=1e-12)  # the two facing edges suffice
     assert (got <= sampled + 1e-9).all()  # never above a value on the rectangle

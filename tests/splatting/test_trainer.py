@@ -222,7 +222,12 @@ def test_random_background_makes_a_covering_scene_opaque():
     wall = torch.stack([xs.flatten(), ys.flatten(), torch.full((576,), 2.5)], dim=1)
     n = wall.shape[0]
     scene = new_params(wall, torch.rand(n, 3, generator=g), torch.full((n, 3), 0.25), opacity=0.99)
-    Ts = torch.stack([look_at(torch.tensor([0.3 * i - 0.45, 0.0, -3.0]), torch.tensor([0.0, 0.0, 2.5])) for i in range(4)])
+    Ts = torch.stack(
+        [
+            look_at(torch.tensor([0.3 * i - 0.45, 0.0, -3.0]), torch.tensor([0.0, 0.0, 2.5]))
+            for i in range(4)
+        ]
+    )
     Ks = K.expand(4, 3, 3)
     imgs = render_views(scene, Ts, Ks, W, H)
     start = {k: v.clone() for k, v in scene.items()}
@@ -231,7 +236,9 @@ def test_random_background_makes_a_covering_scene_opaque():
 
     def mean_alpha(random_background):
         cfg = TrainConfig(
-            iterations=150, densify=DensifyConfig(enabled=False), **{**FAST, "random_background": random_background}
+            iterations=150,
+            densify=DensifyConfig(enabled=False),
+            **{**FAST, "random_background": random_background},
         )
         params = train(start, TrainViews(imgs, Ks, Ts), cfg, progress=False).params
         return float(torch.stack([render(params, T, k, W, H).alpha for T, k in zip(Ts, Ks)]).mean())

@@ -27,8 +27,15 @@ TINY = [
 def two_scenes(tmp_path: Path) -> list[SceneSpec]:
     specs = []
     for seed in (0, 1):
-        clip = make_clip(seed, SyntheticConfig(width=96, height=54, num_frames=5, num_objects=1, camera_motion="sideways"))
-        specs.append(SceneSpec(f"synthetic{seed}", str(write_clip(clip, tmp_path / f"scene{seed}"))))
+        clip = make_clip(
+            seed,
+            SyntheticConfig(
+                width=96, height=54, num_frames=5, num_objects=1, camera_motion="sideways"
+            ),
+        )
+        specs.append(
+            SceneSpec(f"synthetic{seed}", str(write_clip(clip, tmp_path / f"scene{seed}")))
+        )
     return specs
 
 
@@ -68,14 +75,19 @@ def test_recon_benchmark_gives_its_runs_absolute_paths(tmp_path, monkeypatch):
     def fake_run(spec, out, preset, overrides, quiet=True):
         seen.append((spec.path, out, preset))
         figures = {"psnr": 30.0, "ssim": 0.9}
-        return {"pred_vs_gt": figures, "none_vs_gt": figures, "static_psnr": {m: 30.0 for m in bench.RUNS}, "timing": {}}
+        return {
+            "pred_vs_gt": figures,
+            "none_vs_gt": figures,
+            "static_psnr": {m: 30.0 for m in bench.RUNS},
+            "timing": {},
+        }
 
     monkeypatch.setattr(bench, "run_recon_sequence", fake_run)
     (tmp_path / "configs").mkdir()
     (tmp_path / "configs" / "p.yaml").write_text("{}\n")
     monkeypatch.chdir(tmp_path)
     results = run_benchmark([SceneSpec("a", "scenes/a")], Path("bench"), "configs/p.yaml", [])
-    (path, out, preset), = seen
+    ((path, out, preset),) = seen
     assert path == str(tmp_path / "scenes" / "a") and out == tmp_path / "bench" / "runs" / "a"
     assert preset == str(tmp_path / "configs" / "p.yaml")
     assert results["preset"] == "configs/p.yaml"  # reported as given
@@ -87,7 +99,9 @@ def test_recon_benchmark_as_ray_tasks(tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is optional: pip install 'stillsplat[ray]'")
     out = tmp_path / "bench"
     try:
-        results = run_benchmark(two_scenes(tmp_path), out, str(REPO / "configs" / "fast.yaml"), TINY, backend="ray")
+        results = run_benchmark(
+            two_scenes(tmp_path), out, str(REPO / "configs" / "fast.yaml"), TINY, backend="ray"
+        )
     finally:
         ray.shutdown()
     check_results(results, out)
@@ -101,9 +115,28 @@ def test_recon_benchmark_takes_the_davis_resolution_from_the_settings(tmp_path):
 
     root = tmp_path / "davis"
     (root / "JPEGImages" / "1080p" / "dog").mkdir(parents=True)
-    app = [sys.executable, str(REPO / "apps" / "benchmark.py"), "recon", "--davis-root", str(root), "--out", str(tmp_path / "b")]
+    app = [
+        sys.executable,
+        str(REPO / "apps" / "benchmark.py"),
+        "recon",
+        "--davis-root",
+        str(root),
+        "--out",
+        str(tmp_path / "b"),
+    ]
     r = subprocess.run([*app, "--sequences", "dog"], capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr
-    assert "480p does not exist (resolutions here: 1080p)" in r.stderr and "scene.resolution" in r.stderr
-    r = subprocess.run([*app, "--sequences", "cat", "--set", "scene.resolution=1080p"], capture_output=True, text=True)
-    assert "sequences ['cat'] not found under" in r.stderr and "1080p" in r.stderr and "dog" in r.stderr
+    assert (
+        "480p does not exist (resolutions here: 1080p)" in r.stderr
+        and "scene.resolution" in r.stderr
+    )
+    r = subprocess.run(
+        [*app, "--sequences", "cat", "--set", "scene.resolution=1080p"],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        "sequences ['cat'] not found under" in r.stderr
+        and "1080p" in r.stderr
+        and "dog" in r.stderr
+    )

@@ -28,9 +28,11 @@ def test_never_seen_pixels_are_left_out_of_the_seen_psnr(tmp_path):
     assert full["static_psnr_vs_truth"] == plain["static_psnr_vs_truth"]
     assert full["never_seen_fraction"] == round(float(hidden.mean()), 4)
     seen = ~hidden
-    expected = np.mean([
-        10 * np.log10(1 / np.mean(((render[i] / 255.0 - truth[i] / 255.0) ** 2)[seen[i]]))
-        for i in range(n)
-    ])
+    expected = np.mean(
+        [
+            10 * np.log10(1 / np.mean(((render[i] / 255.0 - truth[i] / 255.0) ** 2)[seen[i]]))
+            for i in range(n)
+        ]
+    )
     assert abs(full["static_psnr_vs_truth_seen"] - expected) < 2e-3
     assert full["static_psnr_vs_truth_seen"] > full["static_psnr_vs_truth"] + 10

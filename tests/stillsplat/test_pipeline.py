@@ -73,8 +73,18 @@ def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
     metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
     check_outputs(tmp_path / "out", 6)
     # the mask metrics are those of the written masks against the scene's own
-    pred = np.stack([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0 for p in sorted((tmp_path / "out" / "masks").glob("*.png"))])
-    truth = np.stack([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0 for p in sorted((scene / "masks").glob("*.png"))])
+    pred = np.stack(
+        [
+            cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0
+            for p in sorted((tmp_path / "out" / "masks").glob("*.png"))
+        ]
+    )
+    truth = np.stack(
+        [
+            cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0
+            for p in sorted((scene / "masks").glob("*.png"))
+        ]
+    )
     expected = sequence_metrics(pred, truth)
     for k, v in expected.items():
         assert metrics["mask_metrics"]["refined"][k] == pytest.approx(v), k
@@ -93,7 +103,9 @@ def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsy
     log = capsys.readouterr().out
     assert "[cameras] reusing" in log and "[splat] reusing" in log
     assert (tmp_path / "out" / "gaussians.ply").read_bytes() == before
-    stale = tmp_path / "out" / "cache" / "train-0123456789ab.pt"  # an interrupted run's, other settings
+    stale = (
+        tmp_path / "out" / "cache" / "train-0123456789ab.pt"
+    )  # an interrupted run's, other settings
     stale.parent.mkdir(exist_ok=True)
     stale.write_bytes(b"x")
     run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt", "splat.train.iterations=20"))
@@ -115,7 +127,9 @@ def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
     info = json.loads((tmp_path / "out" / "scene.json").read_text())
     assert info["source"] == str(moved)
     # the loading notes name the scene's new place too
-    assert any(str(moved) in n for n in info["notes"]) and not any(str(scene) in n for n in info["notes"])
+    assert any(str(moved) in n for n in info["notes"]) and not any(
+        str(scene) in n for n in info["notes"]
+    )
     # the same names with other content still recompute
     first = sorted((moved / "images").iterdir())[0]
     img = cv2.imread(str(first))
@@ -163,7 +177,9 @@ def test_static_camera_clip(tmp_path):
 
 def test_frame_filling_object(tmp_path):
     # a box close to the camera: more than half of every frame is the moving object
-    scene = tiny_clip(tmp_path, seed=10, num_objects=1, object_size_range=(0.9, 0.9), object_kinds=("box",))
+    scene = tiny_clip(
+        tmp_path, seed=10, num_objects=1, object_size_range=(0.9, 0.9), object_kinds=("box",)
+    )
     shares = [cv2.imread(str(p), 0).mean() / 255 for p in sorted((scene / "masks").iterdir())]
     assert min(shares) > 0.5, shares
     run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
@@ -206,7 +222,9 @@ def test_interrupted_run_resumes(tmp_path):
     assert not leftover.exists() and not list(out.rglob(".*.tmp"))
     stages = json.loads((out / "stages.json").read_text())
     info = stages["splat"]["info"]
-    assert info["resumed_from_step"] >= 10 and info["train_wall_s"] > 0  # it continued the checkpoint
+    assert (
+        info["resumed_from_step"] >= 10 and info["train_wall_s"] > 0
+    )  # it continued the checkpoint
     # the same training from scratch on the same inputs gives the same model
     for k in ("splat", "renders"):
         stages.pop(k)

@@ -174,17 +174,16 @@ def test_write_clip(tmp_path):
     assert len(list((out / "gt" / "static").glob("*.png"))) == 6
 
 
-
-
-
-
-
-
 def test_never_seen_is_the_background_that_no_frame_shows():
     # a static camera and an object that does not move: nothing it covers is ever revealed
     still = make_clip(
-        11, camera_motion="static", num_objects=1, object_speed_range=(0.001, 0.001),
-        jitter_prob=0.0, **SMALL, **CLEAN,
+        11,
+        camera_motion="static",
+        num_objects=1,
+        object_speed_range=(0.001, 0.001),
+        jitter_prob=0.0,
+        **SMALL,
+        **CLEAN,
     )
     hidden = still.never_seen()
     masks = still.video.gt_masks
@@ -193,8 +192,12 @@ def test_never_seen_is_the_background_that_no_frame_shows():
     assert hidden.sum() >= 0.8 * masks.sum()  # (its outline may still change a little)
     # a fast object under a translating camera reveals most of what it covers
     moving = make_clip(
-        11, camera_motion="sideways", num_objects=1, object_speed_range=(8.0, 8.0),
-        **SMALL, **CLEAN,
+        11,
+        camera_motion="sideways",
+        num_objects=1,
+        object_speed_range=(8.0, 8.0),
+        **SMALL,
+        **CLEAN,
     )
     hidden, masks = moving.never_seen(), moving.video.gt_masks
     assert masks.any() and not (hidden & ~masks).any()
@@ -207,8 +210,12 @@ def test_object_static_fit_is_large_under_a_still_camera():
     fits = []
     for seed in (0, 1):
         clip = make_clip(
-            seed, camera_motion="static", num_objects=2, object_speed_range=(4.0, 6.0),
-            object_size_range=(0.3, 0.4), **{**SMALL, "num_frames": 10},
+            seed,
+            camera_motion="static",
+            num_objects=2,
+            object_speed_range=(4.0, 6.0),
+            object_size_range=(0.3, 0.4),
+            **{**SMALL, "num_frames": 10},
         )
         fit = clip.object_static_fit(step=4)
         assert len(fit) == len(clip.info["objects"])

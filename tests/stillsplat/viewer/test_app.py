@@ -45,22 +45,42 @@ def test_compose_image_overlays_the_mask(scene):
 
 
 def test_available_image_modes(scene):
-    assert available_image_modes(scene) == ["frame", "frame + dynamic mask", "frame + coarse mask", "render", "none"]
+    assert available_image_modes(scene) == [
+        "frame",
+        "frame + dynamic mask",
+        "frame + coarse mask",
+        "render",
+        "none",
+    ]
     scene.thumbnails = {"render": scene.thumbnails["render"]}
     assert available_image_modes(scene) == ["render", "none"]
 
 
 def test_metric_rows_flatten_and_summarise():
     rows = dict(
-        metric_rows({"time": {"recon": 1.23456, "train": 10}, "curve": [3.0, 2.0, 1.5], "ok": True, "x": [{"a": 1}]})
+        metric_rows(
+            {
+                "time": {"recon": 1.23456, "train": 10},
+                "curve": [3.0, 2.0, 1.5],
+                "ok": True,
+                "x": [{"a": 1}],
+            }
+        )
     )
-    assert rows == {"time.recon": "1.235", "time.train": "10", "curve": "3 values, last 1.5", "ok": "true"}
+    assert rows == {
+        "time.recon": "1.235",
+        "time.train": "10",
+        "curve": "3 values, last 1.5",
+        "ok": "true",
+    }
     many = metric_rows({f"k{i}": i for i in range(50)}, limit=10)
     assert len(many) == 11 and many[-1] == ("...", "40 more in metrics.json")
 
 
 def test_summary_names_counts_and_level_of_detail(synthetic_out):
-    text = summary_markdown(load_viewer_scene(synthetic_out, ViewerConfig(max_splats=1000, verbose=False)))
+    text = summary_markdown(
+        load_viewer_scene(synthetic_out, ViewerConfig(max_splats=1000, verbose=False))
+    )
     assert "**synthetic**" in text
     assert "| Gaussians in file | 3,000 |" in text and "| shown | 1,000 |" in text
     assert "| cameras | 4 (192x144) |" in text
@@ -147,6 +167,9 @@ def test_gaussians_shown_slider_resamples(viewer, scene):
     assert viewer.shown == 1000
     counts = [len(h.centers) for h in (viewer.static_splats, viewer.dynamic_splats)]
     assert sum(counts) == 1000 and viewer.dynamic_splats.visible
-    assert f"showing 1,000 of {n:,} Gaussians" in viewer.info.content and "slider" in viewer.info.content
+    assert (
+        f"showing 1,000 of {n:,} Gaussians" in viewer.info.content
+        and "slider" in viewer.info.content
+    )
     viewer.num_shown.value = n
     assert viewer.shown == n and "Level of detail" not in viewer.info.content

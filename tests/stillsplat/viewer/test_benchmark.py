@@ -12,11 +12,18 @@ from stillsplat.viewer import benchmark
 def test_benchmark_without_browser_writes_results(tmp_path):
     parser = argparse.ArgumentParser()
     benchmark.add_arguments(parser)
-    benchmark.run(parser.parse_args(["--out", str(tmp_path), "--sizes", "2000,500", "--no-browser"]))
+    benchmark.run(
+        parser.parse_args(["--out", str(tmp_path), "--sizes", "2000,500", "--no-browser"])
+    )
     results = json.loads((tmp_path / "results.json").read_text())
     rows = results["rows"]
-    assert [r["gaussians"] for r in rows] == [2000, 500] and [r["shown"] for r in rows] == [2000, 500]
-    assert all(r["load_cpu_s"] > 0 and r["build_cpu_s"] > 0 and "first_frame_wall_s" not in r for r in rows)
+    assert [r["gaussians"] for r in rows] == [2000, 500] and [r["shown"] for r in rows] == [
+        2000,
+        500,
+    ]
+    assert all(
+        r["load_cpu_s"] > 0 and r["build_cpu_s"] > 0 and "first_frame_wall_s" not in r for r in rows
+    )
     assert "| 2,000 |" in (tmp_path / "report.md").read_text()
     assert not list(tmp_path.glob("*.ply"))  # the synthetic PLYs are removed
 

@@ -35,9 +35,15 @@ def test_load_synthetic_out_reads_every_part(synthetic_out):
     assert set(scene.thumbnails) == {"frame", "render", "mask", "mask_coarse"}
     frame = scene.thumbnails["frame"][0]
     mask = scene.thumbnails["mask"][0]
-    assert frame.dtype == np.uint8 and frame.shape == (144, 192, 3)  # thumb width 256 > 192: full size
+    assert frame.dtype == np.uint8 and frame.shape == (
+        144,
+        192,
+        3,
+    )  # thumb width 256 > 192: full size
     assert mask.dtype == np.float32 and mask.shape == (144, 192) and 0 < mask.mean() < 0.5
-    assert scene.points.shape == (scene.num_points_in_file, 3) and scene.point_colors.dtype == np.uint8
+    assert (
+        scene.points.shape == (scene.num_points_in_file, 3) and scene.point_colors.dtype == np.uint8
+    )
     assert scene.metrics["frames"] == 4
     assert scene.display_scale == 1.0 and scene.notes == []
     # the synthetic cameras have OpenCV axes with world y down: up is close to -y
@@ -52,7 +58,11 @@ def test_thumbnails_are_downscaled_to_thumb_width(synthetic_out):
 
 def test_splats_activate_like_the_gaussian_module():
     g = torch.Generator().manual_seed(0)
-    p = new_params(torch.randn(50, 3, generator=g), torch.rand(50, 3, generator=g), torch.rand(50, 3, generator=g) + 0.1)
+    p = new_params(
+        torch.randn(50, 3, generator=g),
+        torch.rand(50, 3, generator=g),
+        torch.rand(50, 3, generator=g) + 0.1,
+    )
     p["quats"] = torch.randn(50, 4, generator=g)
     p["opacities"] = torch.randn(50, generator=g)
     p["staticness"] = torch.linspace(-3, 3, 50)
@@ -61,8 +71,12 @@ def test_splats_activate_like_the_gaussian_module():
     assert len(s) == int(keep.sum())
     expected = covariances(p["quats"][keep], torch.exp(p["scales"][keep]))
     np.testing.assert_allclose(s.covariances, expected.numpy(), rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(s.rgbs, (0.5 + 0.28209479 * p["sh0"][keep, 0]).clamp(0, 1).numpy(), atol=1e-6)
-    np.testing.assert_allclose(s.opacities[:, 0], torch.sigmoid(p["opacities"][keep]).numpy(), atol=1e-6)
+    np.testing.assert_allclose(
+        s.rgbs, (0.5 + 0.28209479 * p["sh0"][keep, 0]).clamp(0, 1).numpy(), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        s.opacities[:, 0], torch.sigmoid(p["opacities"][keep]).numpy(), atol=1e-6
+    )
     np.testing.assert_array_equal(s.dynamic, (torch.sigmoid(p["staticness"][keep]) < 0.5).numpy())
 
 
@@ -124,7 +138,9 @@ def test_up_from_cameras():
 def test_bare_ply_with_and_without_staticness(tmp_path):
     from plyfile import PlyData, PlyElement
 
-    p = new_params(torch.randn(200, 3), torch.rand(200, 3), torch.full((200, 3), 0.05), staticness=0.1)
+    p = new_params(
+        torch.randn(200, 3), torch.rand(200, 3), torch.full((200, 3), 0.05), staticness=0.1
+    )
     save_ply(p, tmp_path / "with.ply")
     scene = load_viewer_scene(tmp_path / "with.ply", QUIET)
     assert scene.name == "with" and scene.cameras is None and scene.points is None
@@ -160,7 +176,9 @@ def test_optional_parts_may_be_absent(out_copy):
 
 
 def test_scene_name_is_the_last_part_of_the_recorded_scene(out_copy):
-    (out_copy / "metrics.json").write_text(json.dumps({"scene": "data/JPEGImages/480p/dog/", "frames": 4}))
+    (out_copy / "metrics.json").write_text(
+        json.dumps({"scene": "data/JPEGImages/480p/dog/", "frames": 4})
+    )
     assert load_viewer_scene(out_copy, QUIET).name == "dog"
 
 
@@ -180,14 +198,28 @@ def test_partial_frames_are_matched_by_index(out_copy):
     "setup, match",
     [
         (lambda out: (out / "gaussians.ply").unlink(), r"gaussians\.ply does not exist"),
-        (lambda out: (out / "gaussians.ply").write_bytes(b"not a ply"), r"gaussians\.ply is not a readable PLY"),
-        (lambda out: (out / "cameras.json").write_text("{"), r"cameras\.json is not valid JSON"),
-        (lambda out: (out / "cameras.json").write_text('{"frames": 3}'), r"cameras\.json is not a valid cameras\.json"),
-        (lambda out: (out / "metrics.json").write_text("[1, 2]"), r"metrics\.json must hold a JSON object"),
-        (lambda out: (out / "metrics.json").write_text("{,}"), r"metrics\.json is not valid JSON"),
-        (lambda out: (out / "masks" / "00001.png").write_bytes(b"\x89PNG broken"), r"00001\.png is not a readable image"),
         (
-            lambda out: (out / "colmap" / "sparse" / "0" / "points3D.txt").write_text("1 0.5 x 2 3 4 5 0.1\n"),
+            lambda out: (out / "gaussians.ply").write_bytes(b"not a ply"),
+            r"gaussians\.ply is not a readable PLY",
+        ),
+        (lambda out: (out / "cameras.json").write_text("{"), r"cameras\.json is not valid JSON"),
+        (
+            lambda out: (out / "cameras.json").write_text('{"frames": 3}'),
+            r"cameras\.json is not a valid cameras\.json",
+        ),
+        (
+            lambda out: (out / "metrics.json").write_text("[1, 2]"),
+            r"metrics\.json must hold a JSON object",
+        ),
+        (lambda out: (out / "metrics.json").write_text("{,}"), r"metrics\.json is not valid JSON"),
+        (
+            lambda out: (out / "masks" / "00001.png").write_bytes(b"\x89PNG broken"),
+            r"00001\.png is not a readable image",
+        ),
+        (
+            lambda out: (out / "colmap" / "sparse" / "0" / "points3D.txt").write_text(
+                "1 0.5 x 2 3 4 5 0.1\n"
+            ),
             r"points3D\.txt:1 is not a COLMAP points3D line",
         ),
     ],
@@ -199,7 +231,9 @@ def test_malformed_out_names_the_file(out_copy, setup, match):
 
 
 def test_empty_ply_is_an_error(tmp_path):
-    save_ply(new_params(torch.zeros(0, 3), torch.zeros(0, 3), torch.ones(0, 3)), tmp_path / "empty.ply")
+    save_ply(
+        new_params(torch.zeros(0, 3), torch.zeros(0, 3), torch.ones(0, 3)), tmp_path / "empty.ply"
+    )
     with pytest.raises(ViewerInputError, match=r"empty\.ply holds no Gaussians"):
         load_viewer_scene(tmp_path / "empty.ply", QUIET)
 
@@ -232,7 +266,13 @@ def test_read_points3d_txt(tmp_path):
 
 
 def test_synthetic_out_layout(synthetic_out):
-    for rel in ("gaussians.ply", "cameras.json", "colmap/sparse/0/points3D.txt", "depth.npz", "config.yaml"):
+    for rel in (
+        "gaussians.ply",
+        "cameras.json",
+        "colmap/sparse/0/points3D.txt",
+        "depth.npz",
+        "config.yaml",
+    ):
         assert (synthetic_out / rel).is_file(), rel
     for folder in ("frames", "masks", "masks_coarse", "renders"):
         assert len(list((synthetic_out / folder).iterdir())) == 4, folder
