@@ -3,7 +3,8 @@
     python apps/benchmark.py raster  --out DIR [--configs 50k@427x240,...]
     python apps/benchmark.py cameras --davis-root ROOT [--sequences a,b] --out DIR
     python apps/benchmark.py masks   --davis-root ROOT [--sequences a,b] --out DIR
-    python apps/benchmark.py recon   --davis-root ROOT [--split das3r|all] [--preset fast|default] --out DIR
+    python apps/benchmark.py recon   --davis-root ROOT [--split das3r|all] [--preset fast|default]
+                                     --out DIR
     python apps/benchmark.py viewer  --out DIR [--sizes 200000,12000] [--no-browser]
 
 Each writes DIR/results.json and DIR/report.md.

@@ -1,6 +1,7 @@
 """Reconstruct the static scene of a video with moving objects: masks, cameras, static 3DGS.
 
-    python apps/reconstruct.py SCENE [--out OUT] [--config configs/NAME.yaml] [--masks pred|gt|none] [--set KEY=VALUE ...]
+    python apps/reconstruct.py SCENE [--out OUT] [--config configs/NAME.yaml]
+                               [--masks pred|gt|none] [--set KEY=VALUE ...]
     python apps/reconstruct.py --demo [--out OUT]
 
 SCENE is a folder of frames (*.jpg / *.png, sorted by name), a folder with images/ and optional
@@ -36,7 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out",
         type=Path,
-        help="output folder (default out/<scene name>; out/<sequence> for a DAVIS root, out/demo for --demo)",
+        help=(
+            "output folder (default out/<scene name>; "
+            "out/<sequence> for a DAVIS root, out/demo for --demo)"
+        ),
     )
     p.add_argument(
         "--masks",

@@ -1,9 +1,10 @@
-"""Interactive viewer for a stillsplat output folder (or any INRIA-layout 3DGS .ply), in the browser.
+"""Interactive viewer for a stillsplat output folder (or any INRIA-layout 3DGS .ply), in the
+browser.
 
     python apps/view.py OUT                    # then open http://127.0.0.1:8080
     python apps/view.py OUT --host 0.0.0.0     # reachable from other machines (no authentication!)
     python apps/view.py model.ply              # a bare PLY, with or without a staticness property
-    python apps/view.py OUT --screenshot docs/viewer.png   # save a picture and exit (needs Chromium)
+    python apps/view.py OUT --screenshot docs/viewer.png  # save a picture and exit (needs Chromium)
 
 OUT is a folder written by apps/reconstruct.py: gaussians.ply is required; cameras.json,
 colmap/sparse/0/points3D.txt, frames/, masks/, masks_coarse/, renders/ and metrics.json are shown
@@ -45,7 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-splats",
         type=int,
         default=d.max_splats,
-        help=f"level-of-detail cap: show at most this many Gaussians, randomly chosen (default {d.max_splats:,})",
+        help=(
+            "level-of-detail cap: show at most this many Gaussians, "
+            f"randomly chosen (default {d.max_splats:,})"
+        ),
     )
     p.add_argument(
         "--max-points",
@@ -134,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.frustum_images not in modes:
             viewer.stop()
             raise SystemExit(
-                f"error: --frustum-images {args.frustum_images!r} needs files {args.path} lacks; available: {modes}"
+                f"error: --frustum-images {args.frustum_images!r} "
+                f"needs files {args.path} lacks; available: {modes}"
             )
         viewer.image_mode.value = args.frustum_images
     try:
@@ -144,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                 viewer, args.screenshot, width=width, height=height, timeout_s=args.timeout
             )
             print(
-                f"wrote {args.screenshot}: {len(scene.splats):,} Gaussians shown; viewer ready after "
-                f"{ready_s:.1f} s, settled frame after {ready_s + times['frame_s']:.1f} s (wall clock)"
+                f"wrote {args.screenshot}: {len(scene.splats):,} Gaussians shown; "
+                f"viewer ready after {ready_s:.1f} s, "
+                f"settled frame after {ready_s + times['frame_s']:.1f} s (wall clock)"
             )
             return 0
         print(f"viewer at {viewer.url} (Ctrl+C to stop)")

@@ -74,8 +74,8 @@ _SET_ASIDE = re.compile(r"^\..+\.old$")
 def remove_leftovers(folder: str | Path) -> list[Path]:
     """Delete what killed writers left directly in ``folder``: the temporary files and folders of
     :func:`atomic_path` and :func:`atomic_dir` (``.NAME.XXXXXXXX.tmp``) and the previous folder that
-    :func:`atomic_dir` had set aside (``.NAME.old``). Returns what was removed. Not recursive (what a
-    leftover folder holds goes with it), and only for a folder that no other process writes to."""
+    :func:`atomic_dir` had set aside (``.NAME.old``). Returns what was removed. Not recursive (what
+    a leftover folder holds goes with it), and only for a folder that no other process writes to."""
     folder = Path(folder)
     if not folder.is_dir():
         return []

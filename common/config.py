@@ -1,4 +1,5 @@
-"""Configuration: dataclasses loaded from YAML, overridden from the command line, saved with outputs.
+"""Configuration: dataclasses loaded from YAML, overridden from the command line, saved with
+outputs.
 
 A configuration is a (possibly nested) dataclass. Values come, in increasing priority, from the
 dataclass defaults, a YAML file (``--config configs/NAME.yaml``) and ``--set key.sub=value``
@@ -175,7 +176,8 @@ def load_config(
     overrides: list[str] | None = None,
     base: T | None = None,
 ) -> T:
-    """Build ``cls`` from defaults (or ``base``), an optional YAML file and ``key=value`` overrides."""
+    """Build ``cls`` from defaults (or ``base``), an optional YAML file and ``key=value``
+    overrides."""
     data = to_dict(base) if base is not None else to_dict(cls())
     if path is not None:
         path = Path(path)

@@ -1,7 +1,7 @@
 """Regenerate docs/viewer.png: the viewer on an output folder, photographed in headless Chromium.
 
-    python docs/make_viewer_screenshot.py            # on a synthetic output folder (out/viewer-demo)
-    python docs/make_viewer_screenshot.py out/demo   # on a real one, e.g. from reconstruct.py --demo
+    python docs/make_viewer_screenshot.py           # on a synthetic output folder (out/viewer-demo)
+    python docs/make_viewer_screenshot.py out/demo  # on a real one, e.g. from reconstruct.py --demo
 
 Needs Chromium and playwright (pip install -e '.[browser]'; apt-get install chromium).
 """

@@ -3,9 +3,10 @@
 For every DAVIS sequence: which camera path was taken, how many frames registered, points,
 reprojection error, f/W and CPU seconds (no masks unless ``--masks gt``). On synthetic clips with
 ground truth: rotation and focal-length error of the cameras (with and without GT masks), track
-end-point error, and depth abs-rel (from the ground-truth cameras and from the estimated ones). Plus the CPU time of the whole geometry stage (tracks +
-cameras + depth) on one 50-frame 427x240 clip. Writes ``DIR/results.json`` and ``DIR/report.md``;
-results are rewritten after every sequence, so an interrupted run keeps what it finished.
+end-point error, and depth abs-rel (from the ground-truth cameras and from the estimated ones). Plus
+the CPU time of the whole geometry stage (tracks + cameras + depth) on one 50-frame 427x240 clip.
+Writes ``DIR/results.json`` and ``DIR/report.md``; results are rewritten after every sequence, so an
+interrupted run keeps what it finished.
 """
 
 from __future__ import annotations
@@ -63,7 +64,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--save-cameras",
         default=None,
-        help="write DIR/<sequence>/cameras.json (reusable as the masks benchmark's --geometry folder)",
+        help=(
+            "write DIR/<sequence>/cameras.json "
+            "(reusable as the masks benchmark's --geometry folder)"
+        ),
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -226,7 +230,8 @@ def run_synthetic(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_timing(args: argparse.Namespace) -> dict[str, Any]:
-    """CPU seconds of tracks + cameras + depth for one synthetic clip of ``timing_frames`` at 427x240."""
+    """CPU seconds of tracks + cameras + depth for one synthetic clip of ``timing_frames`` at
+    427x240."""
     from recon.depth import estimate_depth
     from recon.sfm import CameraConfig, estimate_cameras
     from recon.synthetic import make_clip
@@ -264,7 +269,8 @@ def write_camera_report(results: dict[str, Any], out: Path) -> None:
     )
     lines += [
         "",
-        "| sequence | path | registered | frames | points | reproj px | f/W | static frac | CPU s | note |",
+        "| sequence | path | registered | frames | points | "
+        "reproj px | f/W | static frac | CPU s | note |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.get("sequences", {}).items():
@@ -278,14 +284,17 @@ def write_camera_report(results: dict[str, Any], out: Path) -> None:
         if not r.get("reliable", True):
             note += "; UNRELIABLE"
         lines.append(
-            f"| {name} | {r['path']} | {r['registered']} | {r['frames']} | {r['points']} | "
-            f"{r['reproj_px']:.3f} | {r['f_over_w']:.3f} | {'' if sf is None else f'{sf:.2f}'} | {r['cpu_s']:.1f} | {note} |"
+            f"| {name} | {r['path']} | {r['registered']} | {r['frames']} | "
+            f"{r['points']} | {r['reproj_px']:.3f} | {r['f_over_w']:.3f} | "
+            f"{'' if sf is None else f'{sf:.2f}'} | {r['cpu_s']:.1f} | {note} |"
         )
     syn = results.get("synthetic")
     if syn:
         lines += ["", "## Synthetic clips (ground truth)", ""]
         lines += [
-            "| motion | seed | dyn frac | path (no masks) | rot ° | rot ° refined on tracks | focal err | path (GT masks) | rot ° | focal err | track EPE px | depth abs-rel (GT cams) | depth abs-rel (est. cams) |",
+            "| motion | seed | dyn frac | path (no masks) | rot ° | "
+            "rot ° refined on tracks | focal err | path (GT masks) | rot ° | focal err | "
+            "track EPE px | depth abs-rel (GT cams) | depth abs-rel (est. cams) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in syn["clips"]:
@@ -297,10 +306,11 @@ def write_camera_report(results: dict[str, Any], out: Path) -> None:
                 else f"{ba['rot_err_deg_median']:.2f}" + ("" if ba["accepted"] else " (kept SfM)")
             )
             lines.append(
-                f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | {a['path']} | {a['rot_err_deg_median']:.2f} | {refined} | "
-                f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | {b['focal_err_rel']:.3f} | "
-                f"{_fmt(r.get('track_epe_px'))} | {_fmt(r.get('depth_abs_rel'))} | "
-                f"{_fmt(r.get('depth_abs_rel_est_cameras'))} |"
+                f"| {r['motion']} | {r['seed']} | {r['dynamic_frac']:.2f} | "
+                f"{a['path']} | {a['rot_err_deg_median']:.2f} | {refined} | "
+                f"{a['focal_err_rel']:.3f} | {b['path']} | {b['rot_err_deg_median']:.2f} | "
+                f"{b['focal_err_rel']:.3f} | {_fmt(r.get('track_epe_px'))} | "
+                f"{_fmt(r.get('depth_abs_rel'))} | {_fmt(r.get('depth_abs_rel_est_cameras'))} |"
             )
         lines += ["", f"Summary: `{syn['summary']}`"]
     t = results.get("timing")
@@ -353,7 +363,8 @@ def run(args: argparse.Namespace) -> None:
             if not args.quiet:
                 r = results["sequences"][name]
                 print(
-                    f"[cameras] {name}: {r.get('path', 'ERROR')} {r.get('registered', '')}/{r.get('frames', '')} cpu {r.get('cpu_s', 0):.0f}s",
+                    f"[cameras] {name}: {r.get('path', 'ERROR')} "
+                    f"{r.get('registered', '')}/{r.get('frames', '')} cpu {r.get('cpu_s', 0):.0f}s",
                     flush=True,
                 )
             save()

@@ -14,7 +14,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import cv2  # noqa: F401  load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
+# load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
+import cv2  # noqa: F401
 import numpy as np
 
 from common.atomic import atomic_dir
@@ -66,7 +67,8 @@ def _camera_line(cam_id: int, K: np.ndarray, width: int, height: int) -> str:
 def write_colmap_text(
     folder: str | Path, cameras: Cameras, points: SparsePoints | None = None
 ) -> None:
-    """Write ``cameras.txt``, ``images.txt`` and ``points3D.txt`` into ``folder`` (atomically, as a whole).
+    """Write ``cameras.txt``, ``images.txt`` and ``points3D.txt`` into ``folder`` (atomically, as a
+    whole).
 
     Image ids are 1..N in frame order, point ids 1..P in ``points`` order. Observations in
     ``points`` (``obs_frame``/``obs_point``/``obs_xy``) become the 2D points and tracks; without
@@ -123,7 +125,8 @@ def write_colmap_text(
         name = names[i]
         if re.search(r"\s", name):
             raise ValueError(
-                f"write_colmap_text: frame name {name!r} contains whitespace, which COLMAP text files cannot hold"
+                f"write_colmap_text: frame name {name!r} contains "
+                "whitespace, which COLMAP text files cannot hold"
             )
         image_lines.append(
             " ".join(f"{v:.17g}" for v in (*q, *t)).join([f"{i + 1} ", f" {cam_ids[i]} {name}"])

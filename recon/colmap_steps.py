@@ -72,7 +72,8 @@ def bundle_adjust(rec, options, verbose: bool = False) -> None:
 
 @dataclass(frozen=True)
 class SiftSettings:
-    """Feature extraction and sequential matching (the ``CameraConfig`` fields of the same names)."""
+    """Feature extraction and sequential matching (the ``CameraConfig`` fields of the same
+    names)."""
 
     camera_model: str
     max_features: int

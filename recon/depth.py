@@ -67,8 +67,8 @@ def _check_inputs(frames: np.ndarray, cameras: Cameras, masks: np.ndarray | None
         raise ValueError(f"estimate_depth: {n} frames but {len(cameras)} cameras")
     if (cameras.width, cameras.height) != (w, h):
         raise ValueError(
-            f"estimate_depth: cameras are for {cameras.width}x{cameras.height} images but frames are {w}x{h}; "
-            "use cameras.scaled(width, height)"
+            f"estimate_depth: cameras are for {cameras.width}x{cameras.height} images "
+            f"but frames are {w}x{h}; use cameras.scaled(width, height)"
         )
     if masks is not None and (masks.shape != (n, h, w)):
         raise ValueError(

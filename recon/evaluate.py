@@ -37,7 +37,8 @@ def _pairs(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if pred.xy.shape != gt.xy.shape or pred.visible.shape != gt.visible.shape:
         raise ValueError(
-            f"predicted tracks {pred.xy.shape} and ground truth {gt.xy.shape} must have the same [N, K, 2] shape"
+            f"predicted tracks {pred.xy.shape} and ground truth {gt.xy.shape} "
+            "must have the same [N, K, 2] shape"
         )
     k = pred.xy.shape[1]
     sel = np.ones(k, bool) if mask is None else np.asarray(mask, bool)
@@ -86,7 +87,8 @@ def depth_abs_rel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = N
     pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
     if pred.shape != gt.shape:
         raise ValueError(
-            f"depth_abs_rel: predicted depth {pred.shape} and ground truth {gt.shape} differ in shape"
+            f"depth_abs_rel: predicted depth {pred.shape} "
+            f"and ground truth {gt.shape} differ in shape"
         )
     ok = np.isfinite(pred) & np.isfinite(gt) & (pred > 0) & (gt > 0)
     if valid is not None:

@@ -87,7 +87,8 @@ def static_residual(
     T_b: np.ndarray,  # [4, 4] T_cam_world of frame b
     min_depth: float,  # nearest plausible scene depth in frame a (same units as the translations)
 ) -> np.ndarray:  # [M] pixels; inf where no positive depth projects into b
-    """Distance from ``xb`` to the image in b of the ray of ``xa`` for depths in [min_depth, inf)."""
+    """Distance from ``xb`` to the image in b of the ray of ``xa`` for depths in
+    [min_depth, inf)."""
     T_ab = T_b @ np.linalg.inv(T_a)
     R, t = T_ab[:3, :3], T_ab[:3, 3]
     rays = np.linalg.solve(K_a, np.c_[xa, np.ones(len(xa))].T).T  # [M, 3], z = 1
@@ -201,8 +202,9 @@ def static_consistency(
 ) -> dict:
     """Fraction of reliable static (or border) pixels whose motion the poses explain.
 
-    Returns ``{"frac": float, "region": "static"|"border", "pixels": int, "pairs": [[a, b, frac], ...]}``;
-    ``frac`` is nan when no pixel could be evaluated (textureless or no valid pairs).
+    Returns ``{"frac": float, "region": "static"|"border", "pixels": int,
+    "pairs": [[a, b, frac], ...]}``; ``frac`` is nan when no pixel could be evaluated (textureless
+    or no valid pairs).
     """
     n, h, w = frames.shape[:3]
     if K.shape != (n, 3, 3) or T_cam_world.shape != (n, 4, 4):
@@ -267,8 +269,8 @@ def track_support(
     tends to take for moving; but when the camera barely translates, the fitted matrix can also
     absorb a moving object.
 
-    Returns ``{"cameras": float, "fundamental": float, "pairs": [[a, b, cameras, fundamental], ...]}``
-    (shares None when no pair has enough tracks).
+    Returns ``{"cameras": float, "fundamental": float,
+    "pairs": [[a, b, cameras, fundamental], ...]}`` (shares None when no pair has enough tracks).
     """
     n = len(xy)
     pairs = []

@@ -9,7 +9,8 @@ import numpy as np
 def backproject(
     depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, us: np.ndarray, vs: np.ndarray
 ) -> np.ndarray:
-    """World points [M, 3] of pixels (us, vs) (integer indices, centres at +0.5) with depth [H, W]."""
+    """World points [M, 3] of pixels (us, vs) (integer indices, centres at +0.5) with depth
+    [H, W]."""
     z = depth[vs, us].astype(np.float64)
     x = (us + 0.5 - K[0, 2]) / K[0, 0] * z
     y = (vs + 0.5 - K[1, 2]) / K[1, 1] * z

@@ -74,7 +74,8 @@ def fit_rotation_model(
     cfg: RotationModelConfig = RotationModelConfig(),
     progress: bool = False,
 ) -> tuple[np.ndarray, float, dict, list[tuple[int, int, np.ndarray, np.ndarray]]]:
-    """Rotations ``R_cam_world [N, 3, 3]`` (frame 0 = identity), focal length, info, and the matches used."""
+    """Rotations ``R_cam_world [N, 3, 3]`` (frame 0 = identity), focal length, info, and the matches
+    used."""
     from tqdm import tqdm
 
     n, h, w = frames.shape[:3]
@@ -248,7 +249,8 @@ def far_shell_points(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points on a sphere of ``radius`` around the (common) camera centre, sampled on key frames.
 
-    Returns ``xyz [P, 3]``, ``rgb [P, 3] uint8``, ``frame [P]`` and ``xy [P, 2]`` (where each was sampled).
+    Returns ``xyz [P, 3]``, ``rgb [P, 3] uint8``, ``frame [P]`` and ``xy [P, 2]`` (where each was
+    sampled).
     """
     n, h, w = frames.shape[:3]
     ys, xs = np.mgrid[step // 2 : h : step, step // 2 : w : step]

@@ -1,9 +1,11 @@
-"""Scene input: turn what a user points at (frames, a DAVIS sequence, images/ + masks/, a video file,
-a COLMAP project) into a ``Video`` at the working resolution, plus reusable cameras when present.
+"""Scene input: turn what a user points at (frames, a DAVIS sequence, images/ + masks/, a video
+file, a COLMAP project) into a ``Video`` at the working resolution, plus reusable cameras when
+present.
 
 Accepted forms of ``path`` (see DESIGN.md, "SCENE may be"):
 
-- a folder of frames (``*.jpg`` / ``*.jpeg`` / ``*.png``, natural sort by name, so ``f2`` < ``f10``);
+- a folder of frames (``*.jpg`` / ``*.jpeg`` / ``*.png``, natural sort by name,
+  so ``f2`` < ``f10``);
 - a DAVIS-style root with ``sequence`` set (``ROOT/JPEGImages/480p/<seq>``, ground-truth masks from
   ``ROOT/Annotations/480p/<seq>`` when present), or the ``JPEGImages/<res>/<seq>`` folder itself;
 - a folder with ``images/`` and optional ``masks/`` (one mask per frame, same stem, any size that
@@ -61,7 +63,8 @@ class Scene:
 def load_scene(path: str | Path, cfg: SceneConfig | None = None, **overrides) -> Scene:
     """Load a scene in any of the forms listed in the module docstring.
 
-    ``overrides`` replace fields of ``cfg`` (e.g. ``load_scene(root, sequence="dog", max_frames=20)``).
+    ``overrides`` replace fields of ``cfg``
+    (e.g. ``load_scene(root, sequence="dog", max_frames=20)``).
     """
     cfg = replace(cfg or SceneConfig(), **overrides)
     if cfg.stride < 1 or cfg.start < 0 or cfg.max_frames < 0 or cfg.width < 0:
@@ -71,7 +74,8 @@ def load_scene(path: str | Path, cfg: SceneConfig | None = None, **overrides) ->
     path = Path(path).expanduser()
     if not path.exists():
         raise SceneError(
-            f"{path} does not exist; pass a folder of frames, a DAVIS root with a sequence, or a video file"
+            f"{path} does not exist; pass a folder of frames, "
+            "a DAVIS root with a sequence, or a video file"
         )
     notes: list[str] = []
     if path.is_file():
@@ -122,13 +126,15 @@ def _resolve_folder(
         frames_dir = res_dir / cfg.sequence
         if not frames_dir.is_dir():
             raise SceneError(
-                f"sequence {cfg.sequence!r} not found in {res_dir}; available: {', '.join(available) or 'none'}"
+                f"sequence {cfg.sequence!r} not found in {res_dir}; "
+                f"available: {', '.join(available) or 'none'}"
             )
         masks_dir = path / "Annotations" / cfg.resolution / cfg.sequence
         return frames_dir, masks_dir if masks_dir.is_dir() else None, None
     if cfg.sequence:
         raise SceneError(
-            f"a sequence ({cfg.sequence!r}) was given but {path} has no JPEGImages/ folder (not a DAVIS root)"
+            f"a sequence ({cfg.sequence!r}) was given but "
+            f"{path} has no JPEGImages/ folder (not a DAVIS root)"
         )
     full = path.resolve()  # "." or "../seq" inside a DAVIS tree name no parents of their own
     if full.parent.parent.name == "JPEGImages":  # ROOT/JPEGImages/<res>/<seq>
@@ -164,7 +170,8 @@ def _list_images(folder: Path, notes: list[str]) -> list[Path]:
         raise SceneError(f"no *.jpg / *.png frames in {folder}.{found}{hint}")
     if others:
         notes.append(
-            f"ignored {len(others)} non-image file(s) in {folder}: {', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
+            f"ignored {len(others)} non-image file(s) in {folder}: "
+            f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
         )
     return images
 
@@ -175,12 +182,14 @@ def _select(items: list, cfg: SceneConfig, where: Path) -> list:
         chosen = chosen[: cfg.max_frames]
     if len(items) < 2:
         raise SceneError(
-            f"{where} holds only {len(items)} frame; a scene needs at least 2 frames (a video with camera motion)"
+            f"{where} holds only {len(items)} frame; "
+            "a scene needs at least 2 frames (a video with camera motion)"
         )
     if len(chosen) < 2:
         raise SceneError(
-            f"{where}: start={cfg.start}, stride={cfg.stride}, max_frames={cfg.max_frames} keep {len(chosen)} of "
-            f"{len(items)} frames; at least 2 are needed (lower the stride or start)"
+            f"{where}: start={cfg.start}, stride={cfg.stride}, "
+            f"max_frames={cfg.max_frames} keep {len(chosen)} of {len(items)} frames; "
+            "at least 2 are needed (lower the stride or start)"
         )
     return chosen
 
@@ -207,7 +216,8 @@ def _to_rgb8(img: np.ndarray, name: str, notes: dict[str, str]) -> np.ndarray:
         if img[:, :, 3].min() < 255:
             notes.setdefault(
                 "rgba",
-                f"RGBA frames (e.g. {name}) have transparent pixels; alpha was dropped, colours kept",
+                f"RGBA frames (e.g. {name}) have transparent pixels; "
+                "alpha was dropped, colours kept",
             )
         else:
             notes.setdefault("rgba", f"RGBA frames (e.g. {name}) converted to RGB")
@@ -215,7 +225,8 @@ def _to_rgb8(img: np.ndarray, name: str, notes: dict[str, str]) -> np.ndarray:
     if img.ndim == 3 and img.shape[2] == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     raise SceneError(
-        f"{name}: images with shape {img.shape} are not supported; convert the frames to RGB PNG or JPEG"
+        f"{name}: images with shape {img.shape} are not supported; "
+        "convert the frames to RGB PNG or JPEG"
     )
 
 
@@ -224,7 +235,8 @@ def _imread(path: Path) -> np.ndarray:
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise SceneError(
-            f"{path} cannot be decoded as an image (corrupt or not really {path.suffix}); re-export it or remove it"
+            f"{path} cannot be decoded as an image "
+            f"(corrupt or not really {path.suffix}); re-export it or remove it"
         )
     return img
 
@@ -246,8 +258,8 @@ def _read_frames(
         img = _to_rgb8(_imread(f), str(f), conv)
         if img.shape[:2] != (h, w):
             raise SceneError(
-                f"{f} is {img.shape[1]}x{img.shape[0]} but {files[0].name} is {w}x{h}; all frames of a clip "
-                "must have the same size (resize them or remove the odd ones)"
+                f"{f} is {img.shape[1]}x{img.shape[0]} but {files[0].name} is {w}x{h}; "
+                "all frames of a clip must have the same size (resize them or remove the odd ones)"
             )
         frames[i] = _to_working_size(img, size)
     notes.extend(conv.values())
@@ -255,7 +267,8 @@ def _read_frames(
 
 
 def _to_working_size(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``img`` [H0, W0, 3] resized to ``size`` (W, H) by area averaging (itself when it is that size)."""
+    """``img`` [H0, W0, 3] resized to ``size`` (W, H) by area averaging (itself when it is that
+    size)."""
     if (img.shape[1], img.shape[0]) == size:
         return img
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
@@ -279,8 +292,9 @@ def _read_masks(
     if missing:
         n_masks = sum(1 for p in masks_dir.iterdir() if p.suffix.lower() in IMAGE_EXTS)
         raise SceneError(
-            f"{masks_dir} has {n_masks} masks but no mask for {len(missing)} of the {len(files)} frames "
-            f"(first: {missing[0]}, expected {Path(missing[0]).stem}.png); add them or remove the masks folder"
+            f"{masks_dir} has {n_masks} masks but no mask for "
+            f"{len(missing)} of the {len(files)} frames (first: {missing[0]}, "
+            f"expected {Path(missing[0]).stem}.png); add them or remove the masks folder"
         )
     for i, f in enumerate(files):
         mp = _find_mask(masks_dir, f)
@@ -291,7 +305,8 @@ def _read_masks(
             )
         if m.shape[:2] != (h, w):
             raise SceneError(
-                f"{mp} is {m.shape[1]}x{m.shape[0]} but the frames are {w}x{h}; masks must match the frames' size"
+                f"{mp} is {m.shape[1]}x{m.shape[0]} but the frames are {w}x{h}; "
+                "masks must match the frames' size"
             )
         out[i] = _mask_pixels(m)
     notes.append(f"ground-truth masks read from {masks_dir}")
@@ -347,8 +362,8 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise SceneError(
-            f"{path} cannot be opened as a video (unknown format or codec); extract the frames, e.g. "
-            f"`ffmpeg -i {path.name} frames/%05d.png`, and pass the folder"
+            f"{path} cannot be opened as a video (unknown format or codec); extract the frames, "
+            f"e.g. `ffmpeg -i {path.name} frames/%05d.png`, and pass the folder"
         )
     fps = cap.get(cv2.CAP_PROP_FPS) or None
     frames, names, index = [], [], 0
@@ -384,8 +399,8 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
     notes.extend(conv.values())
     if len(frames) < 2:
         raise SceneError(
-            f"{path} gave {len(frames)} frame(s) with start={cfg.start}, stride={cfg.stride}; at least 2 are "
-            "needed (the file may be corrupt, or lower the start/stride)"
+            f"{path} gave {len(frames)} frame(s) with start={cfg.start}, stride={cfg.stride}; "
+            "at least 2 are needed (the file may be corrupt, or lower the start/stride)"
         )
     assert full is not None
     video = _make_video(
@@ -398,7 +413,8 @@ def _load_video_file(path: Path, cfg: SceneConfig, notes: list[str]) -> Scene:
 
 
 def find_colmap_model(folder: Path) -> Path | None:
-    """The first of ``sparse/0``, ``colmap/sparse/0``, ``sparse`` under ``folder`` that holds a model."""
+    """The first of ``sparse/0``, ``colmap/sparse/0``, ``sparse`` under ``folder`` that holds a
+    model."""
     for sub in COLMAP_MODEL_DIRS:
         d = folder / sub
         if any((d / f"cameras.{ext}").is_file() for ext in ("txt", "bin")):
@@ -428,7 +444,8 @@ def _attach_colmap(
     if len(keep) < len(files):
         dropped = [files[i].name for i, j in enumerate(idx) if j is None]
         notes.append(
-            f"{len(dropped)} frame(s) not in the COLMAP model in {model_dir} were dropped (first: {dropped[0]})"
+            f"{len(dropped)} frame(s) not in the COLMAP model in {model_dir} "
+            f"were dropped (first: {dropped[0]})"
         )
         video = _subset_video(video, keep)
     sel = [idx[i] for i in keep]
@@ -439,8 +456,9 @@ def _attach_colmap(
             > 1e-3 * cams.width / full_size[0]
         ):
             raise SceneError(
-                f"the COLMAP model in {model_dir} is for {cams.width}x{cams.height} images but the frames are "
-                f"{full_size[0]}x{full_size[1]} with another aspect ratio; remove the model or use the matching frames"
+                f"the COLMAP model in {model_dir} is for {cams.width}x{cams.height} images "
+                f"but the frames are {full_size[0]}x{full_size[1]} with another aspect ratio; "
+                "remove the model or use the matching frames"
             )
     sub = Cameras(
         K,

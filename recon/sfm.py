@@ -122,7 +122,8 @@ class CameraConfig:
     # moving object that covers much of the image passes the other checks; docs/cameras.md)
     track_path_max_gap: float = 0.2
     seed: int = 0
-    num_threads: int = 1  # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
+    # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
+    num_threads: int = 1
     pinhole: bool = True  # re-adjust the accepted model with zero distortion (K-only cameras)
     # acceptance checks
     min_registered_frac: float = 0.9
@@ -200,7 +201,8 @@ def estimate_cameras(
         )
     if cfg.backend not in _BACKENDS:
         raise ValueError(
-            f"CameraConfig.backend {cfg.backend!r} is not registered; available: {sorted(_BACKENDS)}"
+            f"CameraConfig.backend {cfg.backend!r} is not registered; "
+            f"available: {sorted(_BACKENDS)}"
         )
     backend = _BACKENDS[cfg.backend]()
     if hasattr(backend, "tracks"):
@@ -210,8 +212,8 @@ def estimate_cameras(
         cams, pts = backend.estimate(video, cfg, masks=masks, workdir=wd, progress=progress)
     if len(cams) != n or (cams.width, cams.height) != (video.width, video.height):
         raise RuntimeError(
-            f"camera backend {cfg.backend!r} returned {len(cams)} cameras of {cams.width}x{cams.height} "
-            f"for {n} frames of {video.width}x{video.height}"
+            f"camera backend {cfg.backend!r} returned {len(cams)} cameras of "
+            f"{cams.width}x{cams.height} for {n} frames of {video.width}x{video.height}"
         )
     if tracks is not None and cfg.track_ba.enabled and cams.info.get("path") in SFM_PATHS:
         refined, refined_pts, ba_info = refine_with_tracks(

@@ -12,11 +12,11 @@ objects, which no static point explains, weigh little. The intrinsics stay fixed
 short clip constrain the focal length poorly, and the SfM stage has already chosen it with checks.
 
 The refined poses are kept only when they stay close to the SfM ones (``max_rotation_change_deg``)
-and explain the tracks better (the median reprojection error drops, or they explain a clearly
-larger share of the tracks between frame pairs, ``recon.pose_checks.track_support``); otherwise
-the SfM cameras are returned unchanged. The sparse points become the refined track points (the SIFT points would not
-fit the new poses), with their observations, in the same gauge as the SfM stage: world = first
-camera, median point depth 1.
+and explain the tracks better (the median reprojection error drops, or they explain a clearly larger
+share of the tracks between frame pairs, ``recon.pose_checks.track_support``); otherwise the SfM
+cameras are returned unchanged. The sparse points become the refined track points (the SIFT points
+would not fit the new poses), with their observations, in the same gauge as the SfM stage: world =
+first camera, median point depth 1.
 """
 
 from __future__ import annotations
@@ -87,7 +87,8 @@ def _points(rec, pids: list[int]) -> np.ndarray:
 def _support(
     tracks: Tracks, K: np.ndarray, T: np.ndarray, X: np.ndarray, cfg: TrackBAConfig
 ) -> float:
-    """Share of the tracks between frame pairs that poses T explain (points X give the nearest depth)."""
+    """Share of the tracks between frame pairs that poses T explain (points X give the nearest
+    depth)."""
     from recon.pose_checks import track_support_of
 
     res = track_support_of(tracks.xy, tracks.visible, K, T, X, tol_px=cfg.inlier_px, seed=cfg.seed)
@@ -95,7 +96,8 @@ def _support(
 
 
 def select_tracks(tracks: Tracks, masks: np.ndarray | None, cfg: TrackBAConfig) -> np.ndarray:
-    """Indices of the tracks used: visible in ``min_length`` frames, never on a known dynamic pixel."""
+    """Indices of the tracks used: visible in ``min_length`` frames, never on a known dynamic
+    pixel."""
     vis = tracks.visible
     ok = vis.sum(0) >= cfg.min_length
     if masks is not None:

@@ -130,7 +130,8 @@ def compute_flow(
 
 def masks_at_tracks(masks: np.ndarray, xy: np.ndarray, visible: np.ndarray) -> np.ndarray:
     """[N, K] bool: ``masks`` [N, H, W] at the pixel of each track position ``xy`` [N, K, 2] (NaN
-    outside a track's life; positions clamped into the image), False where not ``visible`` [N, K]."""
+    outside a track's life; positions clamped into the image), False where not ``visible``
+    [N, K]."""
     n, h, w = masks.shape
     u, v = pixels_at_tracks(xy, w, h)
     return masks[np.arange(n)[:, None], v, u] & visible
@@ -201,7 +202,8 @@ def structure_tensor(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def texture_strength(gray: np.ndarray) -> np.ndarray:
-    """Smaller eigenvalue [H, W] of the structure tensor: flow is ill-determined where it is small."""
+    """Smaller eigenvalue [H, W] of the structure tensor: flow is ill-determined where it is
+    small."""
     a, b, c = structure_tensor(gray)
     return 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
 

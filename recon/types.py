@@ -31,7 +31,8 @@ class Video:
     def __post_init__(self) -> None:
         if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
             raise ValueError(
-                f"Video.frames must be [N, H, W, 3] uint8, got {self.frames.shape} {self.frames.dtype}"
+                f"Video.frames must be [N, H, W, 3] uint8, got {self.frames.shape} "
+                f"{self.frames.dtype}"
             )
         if len(self.names) != len(self.frames):
             raise ValueError(f"Video has {len(self.frames)} frames but {len(self.names)} names")
@@ -88,7 +89,8 @@ class Cameras:
         n = len(self.K)
         if self.K.shape != (n, 3, 3) or self.T_cam_world.shape != (n, 4, 4):
             raise ValueError(
-                f"Cameras: K {self.K.shape} and T_cam_world {self.T_cam_world.shape} must be [N,3,3], [N,4,4]"
+                f"Cameras: K {self.K.shape} and T_cam_world {self.T_cam_world.shape} must be "
+                "[N,3,3], [N,4,4]"
             )
 
     def __len__(self) -> int:
@@ -110,7 +112,9 @@ class Cameras:
         return {
             "width": self.width,
             "height": self.height,
-            "convention": "OpenCV axes; T_cam_world maps world to camera; pixel centre at (u+0.5, v+0.5)",
+            "convention": (
+                "OpenCV axes; T_cam_world maps world to camera; pixel centre at (u+0.5, v+0.5)"
+            ),
             "frames": [
                 {"name": name, "K": K.tolist(), "T_cam_world": T.tolist()}
                 for name, K, T in zip(self._names(), self.K, self.T_cam_world)

@@ -1,4 +1,5 @@
-"""Mask benchmark on DAVIS: ``python apps/benchmark.py masks --davis-root ROOT [--sequences a,b] --out DIR``.
+"""Mask benchmark on DAVIS:
+``python apps/benchmark.py masks --davis-root ROOT [--sequences a,b] --out DIR``.
 
 For each sequence: the geometry (tracks, cameras, depth) is computed at the working width (427 px)
 and cached under ``DIR/geometry/<seq>/``; the dynamic masks are computed from it with the default
@@ -63,7 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _cached(path: Path, key: str, times: dict[str, float], load, compute, save):
-    """``load(path)`` when the file exists, else ``compute()`` (timed into ``times[key]``) and ``save``."""
+    """``load(path)`` when the file exists, else ``compute()`` (timed into ``times[key]``) and
+    ``save``."""
     if path.exists():
         return load(path)
     t0 = time.process_time()
@@ -122,7 +124,8 @@ def _geometry(video, folder: Path, progress: bool) -> tuple[Any, Any, Any, dict[
 
 
 def _check_cached(folder: Path, video, tracks, cameras, depth) -> None:
-    """Refuse geometry cached for other frames or another working size (a changed max_frames or width)."""
+    """Refuse geometry cached for other frames or another working size (a changed max_frames or
+    width)."""
     n, size = len(video), (video.width, video.height)
     got_n = {tracks.xy.shape[0], len(cameras)} | (
         {len(depth.depth)} if depth is not None else set()
@@ -132,8 +135,9 @@ def _check_cached(folder: Path, video, tracks, cameras, depth) -> None:
     )
     if got_n != {n} or got_size != {size}:
         raise SystemExit(
-            f"{folder}: the cached geometry is for {sorted(got_n)} frames at {sorted(got_size)} px, but the sequence "
-            f"now has {n} frames at {size[0]}x{size[1]} px; delete {folder} (or pass another --geometry folder) "
+            f"{folder}: the cached geometry is for {sorted(got_n)} frames "
+            f"at {sorted(got_size)} px, but the sequence now has {n} frames "
+            f"at {size[0]}x{size[1]} px; delete {folder} (or pass another --geometry folder) "
             "to recompute it, or use the max_frames and width it was computed with"
         )
 
@@ -170,19 +174,24 @@ def write_mask_report(path: Path, results: dict[str, Any]) -> None:
     lines = [
         "# Dynamic-mask benchmark",
         "",
-        "Metrics per DESIGN.md (per frame at the ground-truth resolution, mean over frames, then sequences; percent).",
-        "`coarse` = track probabilities above α, `refined` = after Algorithm 1, `baseline` = homography-residual cue.",
+        "Metrics per DESIGN.md (per frame at the ground-truth resolution, "
+        "mean over frames, then sequences; percent).",
+        "`coarse` = track probabilities above α, "
+        "`refined` = after Algorithm 1, `baseline` = homography-residual cue.",
         "",
-        "| sequence | frames | coarse Acc | IoU | Pre | Rec | refined Acc | IoU | Pre | Rec | baseline Acc | IoU | Pre | Rec | masks CPU-s / 50 frames |",
+        "| sequence | frames | coarse Acc | IoU | Pre | Rec | refined Acc | IoU | "
+        "Pre | Rec | baseline Acc | IoU | Pre | Rec | masks CPU-s / 50 frames |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["sequences"].items():
         lines.append(
-            f"| {name} | {r['frames']} | {_fmt(r['coarse'])} | {_fmt(r['refined'])} | {_fmt(r['baseline'])} | {r['masks_cpu_s_per_50']:.1f} |"
+            f"| {name} | {r['frames']} | {_fmt(r['coarse'])} | {_fmt(r['refined'])} | "
+            f"{_fmt(r['baseline'])} | {r['masks_cpu_s_per_50']:.1f} |"
         )
     m = results["mean"]
     lines.append(
-        f"| **mean** | | {_fmt(m['coarse'])} | {_fmt(m['refined'])} | {_fmt(m['baseline'])} | {results['masks_cpu_s_per_50_mean']:.1f} |"
+        f"| **mean** | | {_fmt(m['coarse'])} | {_fmt(m['refined'])} | "
+        f"{_fmt(m['baseline'])} | {results['masks_cpu_s_per_50_mean']:.1f} |"
     )
     lines += ["", f"Geometry: {results['geometry_note']}", ""]
     if results.get("overlays"):
@@ -263,7 +272,8 @@ def run(args: argparse.Namespace) -> None:
         results["sequences"][name] = r
         if progress:
             print(
-                f"{name:16s} refined {_fmt(r['refined'])}  coarse {_fmt(r['coarse'])}  baseline {_fmt(r['baseline'])}  {r['masks_cpu_s_per_50']:.1f} CPU-s/50f",
+                f"{name:16s} refined {_fmt(r['refined'])}  coarse {_fmt(r['coarse'])}  "
+                f"baseline {_fmt(r['baseline'])}  {r['masks_cpu_s_per_50']:.1f} CPU-s/50f",
                 flush=True,
             )
         # overlays at the ground-truth resolution
@@ -303,5 +313,6 @@ def run(args: argparse.Namespace) -> None:
     write_mask_report(out / "report.md", results)
     m = results["mean"]
     print(
-        f"{'MEAN':16s} refined {_fmt(m['refined'])}  coarse {_fmt(m['coarse'])}  baseline {_fmt(m['baseline'])}"
+        f"{'MEAN':16s} refined {_fmt(m['refined'])}  "
+        f"coarse {_fmt(m['coarse'])}  baseline {_fmt(m['baseline'])}"
     )

@@ -152,7 +152,8 @@ def _spread(xy: np.ndarray, ids: np.ndarray, count: int, width: int, height: int
 
 
 def _fit_homographies(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, thr: float) -> np.ndarray:
-    """src, dst [P, K, 2], ok [P, K] -> homographies [P, 3, 3] mapping src to dst (NaN when unfit)."""
+    """src, dst [P, K, 2], ok [P, K] -> homographies [P, 3, 3] mapping src to dst (NaN when
+    unfit)."""
     out = np.full((len(src), 3, 3), np.nan)
     for p in range(len(src)):
         m = ok[p]
@@ -199,7 +200,8 @@ def _skew(t: np.ndarray) -> np.ndarray:
 
 
 def _sample_maps(maps: np.ndarray, xy: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Bilinear sample of maps [T, C, h, w] covering a width x height image at xy [T, K, 2] -> [T, K, C]."""
+    """Bilinear sample of maps [T, C, h, w] covering a width x height image at xy [T, K, 2] ->
+    [T, K, C]."""
     grid = torch.from_numpy(
         np.stack([xy[..., 0] / width * 2 - 1, xy[..., 1] / height * 2 - 1], -1)
     ).float()
@@ -225,7 +227,8 @@ def _log_res(r: np.ndarray, unit: float) -> np.ndarray:
 
 
 def _relative(r: np.ndarray, ok: np.ndarray, unit: float) -> np.ndarray:
-    """r, ok [T, K] -> log(1 + r / median over the frame's valid tracks), the median at least unit / 2."""
+    """r, ok [T, K] -> log(1 + r / median over the frame's valid tracks), the median at least
+    unit / 2."""
     out = np.zeros_like(r)
     for t in range(len(r)):
         if ok[t].sum() >= 4:

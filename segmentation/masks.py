@@ -97,20 +97,22 @@ def weights_digest(path: str | Path | None = None) -> str | None:
 def load_classifier(
     path: str | Path | None = None, device: str | torch.device | None = None
 ) -> tuple[TrajectoryClassifier, FeatureConfig, dict]:
-    """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config, info)."""
+    """Load weights written by :func:`save_classifier`; returns (model in eval mode, feature config,
+    info)."""
     from common.config import build_config
 
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.is_file():
         raise FileNotFoundError(
-            f"classifier weights {path} do not exist; train them with `python apps/train_segmenter.py` "
-            "or set segmentation.weights to a trained file"
+            f"classifier weights {path} do not exist; train them with "
+            "`python apps/train_segmenter.py` or set segmentation.weights to a trained file"
         )
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors come in many types
         raise ValueError(
-            f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere"
+            f"{path} is not a trajectory-classifier file ({e}); "
+            "retrain or point segmentation.weights elsewhere"
         ) from e
     try:
         net_cfg = build_config(NetworkConfig, payload["network"])
@@ -121,7 +123,8 @@ def load_classifier(
         )
     except (KeyError, RuntimeError, ValueError) as e:
         raise ValueError(
-            f"{path} is not a trajectory-classifier file ({e}); retrain or point segmentation.weights elsewhere"
+            f"{path} is not a trajectory-classifier file ({e}); "
+            "retrain or point segmentation.weights elsewhere"
         ) from e
     model.eval()
     if device is not None:
@@ -170,7 +173,8 @@ def track_spacing(tracks: Tracks) -> float:
 
 
 def window_spacing(windows: list[WindowFeatures]) -> float:
-    """Median nearest-neighbour distance of the classified tracks in their reference frames (pixels)."""
+    """Median nearest-neighbour distance of the classified tracks in their reference frames
+    (pixels)."""
     from scipy.spatial import cKDTree
 
     dists = [
@@ -309,12 +313,14 @@ def segment_video(
     backbone: torch.nn.Module | None = None,
     progress: bool = False,
 ) -> Masks:
-    """Coarse and refined dynamic masks at the resolution of the cameras (the working resolution)."""
+    """Coarse and refined dynamic masks at the resolution of the cameras (the working
+    resolution)."""
     cfg = cfg or SegmentationConfig()
     n = len(video)
     if tracks.xy.shape[0] != n or len(cameras) != n:
         raise ValueError(
-            f"segment_video: {n} frames but tracks for {tracks.xy.shape[0]} and {len(cameras)} cameras"
+            f"segment_video: {n} frames but tracks for "
+            f"{tracks.xy.shape[0]} and {len(cameras)} cameras"
         )
     W, H = cameras.width, cameras.height
     frames = video.frames

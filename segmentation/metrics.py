@@ -22,7 +22,8 @@ def _ratio(num: int, den: int, empty: bool) -> float:
 
 
 def frame_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
-    """pred, gt [H, W] bool (True = dynamic) -> {"acc", "iou", "pre", "rec"} as fractions in [0, 1]."""
+    """pred, gt [H, W] bool (True = dynamic) -> {"acc", "iou", "pre", "rec"} as fractions in
+    [0, 1]."""
     if pred.shape != gt.shape or pred.ndim != 2:
         raise ValueError(
             f"frame_metrics: pred {pred.shape} and gt {gt.shape} must be the same [H, W]"

@@ -93,7 +93,8 @@ class ClusterMixing(nn.Module):
     def forward(
         self, tokens: torch.Tensor, summary: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        """tokens [B, L, D] queries; summary [B, K, D] track summaries; mask [B, K] -> update [B, L, D]."""
+        """tokens [B, L, D] queries; summary [B, K, D] track summaries; mask [B, K] -> update
+        [B, L, D]."""
         s = self.norm_c(summary)
         c, _ = _masked_softmax_pool(self.assign(s), s, mask.to(s.dtype))  # [B, M, D]
         c = c + self.self_attn(c, c, c, need_weights=False)[0]
@@ -187,8 +188,10 @@ class TrajectoryClassifier(nn.Module):
             or sem.shape[2] != self.cfg.sem_components
         ):
             raise ValueError(
-                f"TrajectoryClassifier: traj {tuple(traj.shape)} must be [B, K, T, {len(CHANNELS)}], visible [B, K, T], "
-                f"sem [B, K, {self.cfg.sem_components}]; got visible {tuple(visible.shape)}, sem {tuple(sem.shape)}"
+                f"TrajectoryClassifier: traj {tuple(traj.shape)} "
+                f"must be [B, K, T, {len(CHANNELS)}], visible [B, K, T], "
+                f"sem [B, K, {self.cfg.sem_components}]; "
+                f"got visible {tuple(visible.shape)}, sem {tuple(sem.shape)}"
             )
         if mask is None:
             mask = visible.any(-1)

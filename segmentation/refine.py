@@ -54,7 +54,8 @@ class RefineConfig:
     # RegionSegmenter
     superpixel_px: int = 8  # mean superpixel side in pixels
     compactness: float = 12.0  # SLIC compactness (higher = more regular superpixels)
-    merge_threshold: float = 2.0  # stop merging regions when their distance exceeds this (chosen on synthetic validation clips)
+    # stop merging regions when their distance exceeds this (chosen on synthetic validation clips)
+    merge_threshold: float = 2.0
     colour_scale: float = 12.0  # Lab distance that counts as 1
     semantic_weight: float = 1.0  # weight of (1 - cosine similarity) of semantic features
     edge_weight: float = (
@@ -75,7 +76,8 @@ def refine_mask(
     seed: int | np.random.Generator = 0,
     max_queries: int | None = None,
 ) -> np.ndarray:
-    """Algorithm 1 on one image; ``segmenter.set_image`` must have been called. Returns [H, W] bool."""
+    """Algorithm 1 on one image; ``segmenter.set_image`` must have been called. Returns [H, W]
+    bool."""
     coarse = np.asarray(coarse)
     if coarse.ndim != 2:
         raise ValueError(f"refine_mask: coarse mask must be [H, W], got {coarse.shape}")
@@ -333,7 +335,8 @@ class RegionSegmenter:
 
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(
-                f"RegionSegmenter.set_image: expected [H, W, 3] uint8, got {image.shape} {image.dtype}"
+                "RegionSegmenter.set_image: expected [H, W, 3] uint8, "
+                f"got {image.shape} {image.dtype}"
             )
         cfg = self.cfg
         h, w = image.shape[:2]
@@ -427,8 +430,8 @@ def build_segmenter(cfg: RefineConfig | None = None) -> PromptSegmenter:
     if cfg.backend == "sam2":
         if not sam2_available(cfg):
             raise ValueError(
-                "refine.backend=sam2 needs the sam2 package and refine.sam2_checkpoint (an existing file) "
-                "and refine.sam2_config; install sam2 or set refine.backend=regions"
+                "refine.backend=sam2 needs the sam2 package and refine.sam2_checkpoint (an "
+                "existing file) and refine.sam2_config; install sam2 or set refine.backend=regions"
             )
         return Sam2Segmenter(cfg.sam2_checkpoint, cfg.sam2_config)
     return RegionSegmenter(cfg)

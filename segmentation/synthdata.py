@@ -130,7 +130,8 @@ def _smooth_field(rng: np.random.Generator, shape: tuple[int, int], cells: int) 
 
 
 def degrade_depth(depth: np.ndarray, dynamic: np.ndarray, rng: np.random.Generator) -> Depth:
-    """Ground-truth depth [N, H, W] -> what multi-view depth looks like: errors, holes, bad moving parts."""
+    """Ground-truth depth [N, H, W] -> what multi-view depth looks like: errors, holes, bad moving
+    parts."""
     n, h, w = depth.shape
     out = depth.astype(np.float32).copy()
     conf = np.zeros_like(out)
@@ -160,7 +161,8 @@ def noisy_tracks(
     cfg: SynthDataConfig,
     scale: float,  # pixels per 427-px-width pixel
 ) -> Tracks:
-    """Jitter, drift away from the reference frame, dropouts, flow bleeding, stochastic background motion."""
+    """Jitter, drift away from the reference frame, dropouts, flow bleeding, stochastic background
+    motion."""
     xy = tracks.xy.astype(np.float64).copy()
     vis = tracks.visible.copy()
     n, k = vis.shape

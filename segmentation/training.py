@@ -171,7 +171,8 @@ def _worker_make(job: tuple[int, SynthDataConfig, FeatureConfig, str]) -> str:
 
 
 def build_cache(cfg: SegmenterTrainConfig, split: str, *, progress: bool = True) -> list[Path]:
-    """Generate (or reuse) the windows of a split ('train' or 'val'); returns their files in seed order."""
+    """Generate (or reuse) the windows of a split ('train' or 'val'); returns their files in seed
+    order."""
     base = cfg.seed if split == "train" else cfg.val_seed
     count = cfg.train_clips if split == "train" else cfg.val_clips
     folder = Path(cfg.cache) / _cache_key(cfg) / split
@@ -262,7 +263,8 @@ def _ap(scores: np.ndarray, labels: np.ndarray) -> float:
 def evaluate(
     model: TrajectoryClassifier, windows: list[TrainingWindow], threshold: float = 0.7
 ) -> dict[str, float]:
-    """Track-level figures over windows: loss, accuracy, IoU / precision / recall of dynamic tracks at α, AP."""
+    """Track-level figures over windows: loss, accuracy, IoU / precision / recall of dynamic tracks
+    at α, AP."""
     model.eval()
     losses, probs, labels = [], [], []
     for w in windows:
@@ -332,7 +334,8 @@ def _train(
     rng = np.random.default_rng([cfg.seed, 1])
     if cfg.network.sem_components != cfg.features.sem_components:
         raise ValueError(
-            f"network.sem_components ({cfg.network.sem_components}) must equal features.sem_components ({cfg.features.sem_components})"
+            f"network.sem_components ({cfg.network.sem_components}) "
+            f"must equal features.sem_components ({cfg.features.sem_components})"
         )
     model = TrajectoryClassifier(cfg.network)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
@@ -376,7 +379,8 @@ def _train(
                 best_state = copy.deepcopy(model.state_dict())
             if progress:
                 tqdm.write(
-                    f"step {step + 1}: val loss {ev['loss']:.4f} iou {ev['iou']:.3f} ap {ev['ap']:.3f}"
+                    f"step {step + 1}: val loss {ev['loss']:.4f} "
+                    f"iou {ev['iou']:.3f} ap {ev['ap']:.3f}"
                 )
     history["train_cpu_s"] = time.process_time() - t0
     if best_state is not None:
@@ -406,9 +410,9 @@ def pixel_validation(
     refine: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation clips,
-    made as the pipeline makes them (segmentation.masks.segment_video: the same splat, threshold,
-    prompt segmenter and semantic maps for the regions)."""
+    """Mask metrics (DESIGN.md definitions, percent) of coarse and refined masks on validation
+    clips, made as the pipeline makes them (segmentation.masks.segment_video: the same splat,
+    threshold, prompt segmenter and semantic maps for the regions)."""
     from recon.synthetic import make_clip
     from segmentation.backbone import build_backbone, semantic_maps
     from segmentation.features import WindowFeatures

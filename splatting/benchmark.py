@@ -1,4 +1,5 @@
-"""Rasterizer speed and memory: ``python apps/benchmark.py raster --out DIR [--configs 50k@427x240,...]``.
+"""Rasterizer speed and memory:
+``python apps/benchmark.py raster --out DIR [--configs 50k@427x240,...]``.
 
 Each configuration runs in a fresh subprocess (so its peak RSS is its own), renders the benchmark
 scene (``splatting.rasterizer.bench_scene``) and times forward and forward+backward (L1 loss against
@@ -141,8 +142,9 @@ def run(args: argparse.Namespace) -> None:
     for c in configs:
         r = _subprocess(c, args.repeats, args.threads, "fast")
         print(
-            f"{c:>14}: fwd {r['fwd_cpu_s']:.3f} CPU-s, fwd+bwd {r['fwdbwd_cpu_s']:.3f} CPU-s "
-            f"({r['fwdbwd_wall_s']:.3f} s wall), peak RSS {r['peak_rss_mb']:.0f} MB, {r['pairs']:,} pairs",
+            f"{c:>14}: fwd {r['fwd_cpu_s']:.3f} CPU-s, "
+            f"fwd+bwd {r['fwdbwd_cpu_s']:.3f} CPU-s ({r['fwdbwd_wall_s']:.3f} s wall), "
+            f"peak RSS {r['peak_rss_mb']:.0f} MB, {r['pairs']:,} pairs",
             flush=True,
         )
         results.append(r)
@@ -181,21 +183,24 @@ def report(res: dict) -> str:
         f"torch {res['machine']['torch']}, {res['machine']['platform']}; medians after a warm-up; "
         "CPU-s = process time of all threads.",
         "",
-        "| N | image | fwd CPU-s | fwd+bwd CPU-s | fwd wall s | fwd+bwd wall s | peak RSS MB | pairs | threads |",
+        "| N | image | fwd CPU-s | fwd+bwd CPU-s | fwd wall s | "
+        "fwd+bwd wall s | peak RSS MB | pairs | threads |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["configs"]:
         lines.append(
-            f"| {r['n']:,} | {r['width']}x{r['height']} | {r['fwd_cpu_s']:.3f} | {r['fwdbwd_cpu_s']:.3f} | "
-            f"{r['fwd_wall_s']:.3f} | {r['fwdbwd_wall_s']:.3f} | {r['peak_rss_mb']:.0f} | {r['pairs']:,} | {r['threads']} |"
+            f"| {r['n']:,} | {r['width']}x{r['height']} | {r['fwd_cpu_s']:.3f} | "
+            f"{r['fwdbwd_cpu_s']:.3f} | {r['fwd_wall_s']:.3f} | {r['fwdbwd_wall_s']:.3f} | "
+            f"{r['peak_rss_mb']:.0f} | {r['pairs']:,} | {r['threads']} |"
         )
     ref = res["reference"]
     t = res["target"]
     lines += [
         "",
-        f"Dense reference (every pixel x every Gaussian) at {ref['config']}: fwd+bwd "
-        f"{ref['dense']['fwdbwd_cpu_s']:.3f} CPU-s vs {ref['fast']['fwdbwd_cpu_s']:.3f} CPU-s for the tiled "
-        f"rasterizer ({ref['fwdbwd_ratio']:.1f}x).",
+        f"Dense reference (every pixel x every Gaussian) at {ref['config']}: "
+        f"fwd+bwd {ref['dense']['fwdbwd_cpu_s']:.3f} CPU-s vs "
+        f"{ref['fast']['fwdbwd_cpu_s']:.3f} CPU-s for the tiled rasterizer "
+        f"({ref['fwdbwd_ratio']:.1f}x).",
         "",
         f"Target: <= {t['fwdbwd_cpu_s']} CPU-s fwd+bwd and <= {t['peak_rss_mb']} MB peak RSS at "
         f"{t['n']:,} Gaussians, {t['width']}x{t['height']}.",

@@ -200,7 +200,8 @@ def check_params(params: Gaussians) -> int:
             raise ValueError(f"params[{k!r}] has shape {tuple(params[k].shape)}, expected {shape}")
     if params["sh0"].shape != (n, 1, 3) or params["shN"].ndim != 3 or params["shN"].shape[0] != n:
         raise ValueError(
-            f"sh0 {tuple(params['sh0'].shape)} / shN {tuple(params['shN'].shape)} must be [N,1,3] / [N,K-1,3]"
+            f"sh0 {tuple(params['sh0'].shape)} / shN {tuple(params['shN'].shape)} "
+            "must be [N,1,3] / [N,K-1,3]"
         )
     sh_degree_of(params)
     return n
@@ -228,7 +229,8 @@ def _ply_names(num_rest: int) -> list[str]:
 
 
 def save_ply(params: Gaussians, path: str | Path) -> None:
-    """Write ``params`` as an INRIA 3DGS binary PLY with an extra ``staticness`` (logit) property."""
+    """Write ``params`` as an INRIA 3DGS binary PLY with an extra ``staticness`` (logit)
+    property."""
     from plyfile import PlyData, PlyElement
 
     n = check_params(params)

@@ -59,13 +59,15 @@ def init_from_depth(
     seed: int = 0,
     extra_points: tuple[np.ndarray, np.ndarray] | None = None,  # (xyz [P, 3], rgb [P, 3] uint8)
 ) -> Gaussians:
-    """Gaussians at back-projected static pixels (and optional sparse points), colours from the frames,
-    isotropic scales from nearest-neighbour spacing. Returns float32 raw parameters on the CPU."""
+    """Gaussians at back-projected static pixels (and optional sparse points), colours from the
+    frames, isotropic scales from nearest-neighbour spacing. Returns float32 raw parameters on the
+    CPU."""
     cfg = cfg or InitConfig()
     V, H, W = depth.shape
     if frames.shape[:3] != (V, H, W) or confidence.shape != (V, H, W):
         raise ValueError(
-            f"init_from_depth: frames {frames.shape}, depth {depth.shape}, confidence {confidence.shape} disagree"
+            f"init_from_depth: frames {frames.shape}, "
+            f"depth {depth.shape}, confidence {confidence.shape} disagree"
         )
     rng = np.random.default_rng(seed)
     s = max(1, cfg.stride)

@@ -2,9 +2,10 @@
 
     out = rasterize(means, quats, scales, opacities, colors, staticness, T_cam_world, K, W, H)
 
-Conventions: OpenCV camera axes (x right, y down, z forward); ``T_cam_world`` maps world points
-into the camera; the centre of pixel (u, v) lies at continuous image coordinates (u + 0.5, v + 0.5)
-(COLMAP's convention), so a point projecting to (x, y) = K @ p / z falls in pixel (floor(x), floor(y)).
+Conventions: OpenCV camera axes (x right, y down, z forward); ``T_cam_world`` maps world points into
+the camera; the centre of pixel (u, v) lies at continuous image coordinates (u + 0.5, v + 0.5)
+(COLMAP's convention), so a point projecting to (x, y) = K @ p / z falls in pixel
+(floor(x), floor(y)).
 
 Image formation (per pixel, Gaussians in increasing view depth):
 
@@ -281,7 +282,8 @@ def _bin(
 
 
 def _lane_basis(s: RasterSettings, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """[P, 6] monomials (lx^2, lx ly, ly^2, lx, ly, 1) of each lane's offset from the tile centre."""
+    """[P, 6] monomials (lx^2, lx ly, ly^2, lx, ly, 1) of each lane's offset from the tile
+    centre."""
     lane = torch.arange(s.tile_width * s.tile_height, device=device)
     # offsets from the tile's centre (small numbers keep the expanded polynomial accurate)
     lx = (lane % s.tile_width).to(dtype) + 0.5 - 0.5 * s.tile_width
@@ -461,7 +463,8 @@ class _Composite(torch.autograd.Function):
             st = stat[sl].view(tc, L, 1)
             G = _take(g_tiles, tiles)  # [Tc, C + 2, P]
             # g_i = dL/dw_i per cell, u_i = w_i g_i, suffix_i = sum_{j>i} u_j;
-            # dL/dbeta_i = T_{i-1} g_i - suffix_i / (1 - beta_i) = (T_i g_i - suffix_i) / (1 - beta_i),
+            # dL/dbeta_i = T_{i-1} g_i - suffix_i / (1 - beta_i) = (T_i g_i - suffix_i) / (1 -
+            # beta_i),
             # which is 0 past the termination point because T and suffix are.
             g = torch.bmm(feat[sl].view(tc, L, nf), G)  # [Tc, L, P]
             u = w * g

@@ -55,7 +55,8 @@ def _edit(
     fn: Callable[[str, Tensor], Tensor],
     moment_fn: Callable[[str, Tensor], Tensor],
 ) -> None:
-    """Replace every parameter p by fn(name, p) and every optimizer moment m by moment_fn(name, m)."""
+    """Replace every parameter p by fn(name, p) and every optimizer moment m by
+    moment_fn(name, m)."""
     for name in list(params):
         old = params[name]
         new = fn(name, old.detach()).requires_grad_(old.requires_grad)

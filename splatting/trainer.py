@@ -70,11 +70,13 @@ class TrainViews:
             )
         if self.K.shape != (v, 3, 3) or self.T_cam_world.shape != (v, 4, 4):
             raise ValueError(
-                f"TrainViews: K {tuple(self.K.shape)} / T_cam_world {tuple(self.T_cam_world.shape)} must be [V,3,3] / [V,4,4]"
+                f"TrainViews: K {tuple(self.K.shape)} / "
+                f"T_cam_world {tuple(self.T_cam_world.shape)} must be [V,3,3] / [V,4,4]"
             )
         if self.weights is not None and self.weights.shape != self.images.shape[:3]:
             raise ValueError(
-                f"TrainViews.weights {tuple(self.weights.shape)} must be [V, H, W] = {tuple(self.images.shape[:3])}"
+                f"TrainViews.weights {tuple(self.weights.shape)} "
+                f"must be [V, H, W] = {tuple(self.images.shape[:3])}"
             )
 
     @property

@@ -137,7 +137,8 @@ def _images_from_jpg(folder: Path, W: int, H: int) -> np.ndarray:
 
 
 def _strip(out: Path, renders: dict, frames: np.ndarray, W: int, H: int) -> None:
-    """input | predicted mask | predicted-mask render | GT-mask render | no-mask render (middle frame)."""
+    """input | predicted mask | predicted-mask render | GT-mask render | no-mask render (middle
+    frame)."""
     i = len(frames) // 2
     mask = _masks(out / "pred" / "masks")[i]
     mask = cv2.resize(mask.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
@@ -283,7 +284,8 @@ def write_recon_reports(results: dict, out: Path, split: str) -> None:
     lines = [
         "# Static-scene reconstruction benchmark",
         "",
-        f"Split: **{split}** ({len(results['sequences'])} sequences). Ours on DAVIS-2016; the paper's figures are on DAVIS-2017.",
+        f"Split: **{split}** ({len(results['sequences'])} sequences). "
+        "Ours on DAVIS-2016; the paper's figures are on DAVIS-2017.",
         f"Preset `{results['preset']}`: "
         + ", ".join(f"{k} {v}" for k, v in settings.items())
         + ".",
@@ -291,10 +293,13 @@ def write_recon_reports(results: dict, out: Path, split: str) -> None:
         "| method | PSNR vs GT-mask render | SSIM vs GT-mask render |",
         "|---|---|---|",
         f"| paper (DAVIS-2017, {split}) | {paper['psnr']:.2f} | {paper['ssim']:.3f} |",
-        f"| ours, predicted masks | {m['pred_vs_gt']['psnr']:.2f} | {m['pred_vs_gt']['ssim']:.3f} |",
-        f"| ours, no masks (plain 3DGS) | {m['none_vs_gt']['psnr']:.2f} | {m['none_vs_gt']['ssim']:.3f} |",
+        f"| ours, predicted masks | {m['pred_vs_gt']['psnr']:.2f} | "
+        f"{m['pred_vs_gt']['ssim']:.3f} |",
+        f"| ours, no masks (plain 3DGS) | {m['none_vs_gt']['psnr']:.2f} | "
+        f"{m['none_vs_gt']['ssim']:.3f} |",
         "",
-        "| sequence | pred vs GT PSNR | SSIM | none vs GT PSNR | SSIM | static PSNR pred / gt / none | mask IoU | cameras | minutes |",
+        "| sequence | pred vs GT PSNR | SSIM | none vs GT PSNR | SSIM | "
+        "static PSNR pred / gt / none | mask IoU | cameras | minutes |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in results["sequences"].items():
@@ -302,13 +307,15 @@ def write_recon_reports(results: dict, out: Path, split: str) -> None:
         mins = sum(t["wall_s"] for t in s["timing"].values()) / 60
         sp = s["static_psnr"]
         lines.append(
-            f"| {name} | {s['pred_vs_gt']['psnr']:.2f} | {s['pred_vs_gt']['ssim']:.3f} | {s['none_vs_gt']['psnr']:.2f} | "
-            f"{s['none_vs_gt']['ssim']:.3f} | {sp['pred']:.2f} / {sp['gt']:.2f} / {sp['none']:.2f} | "
+            f"| {name} | {s['pred_vs_gt']['psnr']:.2f} | {s['pred_vs_gt']['ssim']:.3f} | "
+            f"{s['none_vs_gt']['psnr']:.2f} | {s['none_vs_gt']['ssim']:.3f} | "
+            f"{sp['pred']:.2f} / {sp['gt']:.2f} / {sp['none']:.2f} | "
             f"{'' if iou is None else f'{iou:.1f}'} | {s.get('camera_path')} | {mins:.1f} |"
         )
     lines += [
         "",
-        f"Total wall time: {results['timing']['wall_s'] / 60:.1f} min ({results['timing']['backend']} backend).",
+        f"Total wall time: {results['timing']['wall_s'] / 60:.1f} min "
+        f"({results['timing']['backend']} backend).",
         "",
     ]
     atomic_write_text(out / "report.md", "\n".join(lines))
@@ -348,7 +355,8 @@ def _write_html(results: dict, out: Path, split: str, paper: dict, md_lines: lis
             )
     atomic_write_text(
         out / "report.html",
-        f"<!doctype html><meta charset=utf-8><title>stillsplat recon benchmark</title><body>{body}</body>",
+        "<!doctype html><meta charset=utf-8><title>stillsplat recon benchmark</title>"
+        f"<body>{body}</body>",
     )
 
 

@@ -213,8 +213,8 @@ class Pipeline:
         if len(video) > LONG_CLIP_FRAMES:
             self._log(
                 f"[frames] {len(video)} frames: the time of every stage grows with the frame count "
-                "(a 50-frame clip takes about 5 minutes on 2 CPU cores with configs/fast.yaml); for a "
-                "first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
+                "(a 50-frame clip takes about 5 minutes on 2 CPU cores with configs/fast.yaml); "
+                "for a first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
             )
         info = read_json(self.out / "scene.json")
         if any(

@@ -71,7 +71,8 @@ class StageRunner:
         return bool(rec) and rec.get("fingerprint") == fp and all(Path(p).exists() for p in outputs)
 
     def run(self, name: str, fp: str, outputs: list[Path], fn: Callable[[], dict | None]) -> dict:
-        """Run ``fn`` unless stage ``name`` is already done with fingerprint ``fp``; returns its record."""
+        """Run ``fn`` unless stage ``name`` is already done with fingerprint ``fp``; returns its
+        record."""
         if not self.force and self.is_done(name, fp, outputs):
             rec = self.records[name]
             self.log(
@@ -94,6 +95,7 @@ class StageRunner:
         self.records[name] = rec
         self._save()
         self.log(
-            f"[{name}] done in {rec['wall_s']:.1f} s ({rec['cpu_s']:.1f} CPU-s, peak RSS {rec['peak_rss_mb']:.0f} MB)"
+            f"[{name}] done in {rec['wall_s']:.1f} s "
+            f"({rec['cpu_s']:.1f} CPU-s, peak RSS {rec['peak_rss_mb']:.0f} MB)"
         )
         return rec

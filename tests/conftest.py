@@ -45,7 +45,8 @@ def _skip_cuda_without_cuda(request):
 
 @pytest.fixture(scope="session")
 def davis_root() -> Path:
-    """The DAVIS-2016 development data ($DAVIS_ROOT or ../shared/data/davis2016); skips if absent."""
+    """The DAVIS-2016 development data ($DAVIS_ROOT or ../shared/data/davis2016); skips if
+    absent."""
     root = Path(os.environ.get("DAVIS_ROOT", REPO.parent / "shared" / "data" / "davis2016"))
     if not (root / "JPEGImages").is_dir():
         pytest.skip(f"DAVIS data not found at {root} (set DAVIS_ROOT)")

@@ -164,7 +164,8 @@ def _check(cfg: SyntheticConfig) -> None:
         raise ValueError(f"SyntheticConfig: num_frames must be >= 1, got {cfg.num_frames}")
     if cfg.camera_motion != "random" and cfg.camera_motion not in CAMERA_MOTIONS:
         raise ValueError(
-            f"SyntheticConfig: camera_motion {cfg.camera_motion!r} is not 'random' or one of {CAMERA_MOTIONS}"
+            f"SyntheticConfig: camera_motion {cfg.camera_motion!r} "
+            f"is not 'random' or one of {CAMERA_MOTIONS}"
         )
     for name in (
         "object_count",
@@ -200,7 +201,8 @@ def _shade(
     ambient: float,
     out: np.ndarray,
 ) -> np.ndarray:
-    """Write the colour of every pixel whose index >= 0 into ``out`` [H*W, 3]; returns face ids [H*W]."""
+    """Write the colour of every pixel whose index >= 0 into ``out`` [H*W, 3]; returns face ids
+    [H*W]."""
     flat_idx, flat_depth = index.ravel(), depth.ravel()
     flat_dirs = dirs.reshape(3, -1)
     faces = np.full(flat_idx.shape, -1, np.int8)

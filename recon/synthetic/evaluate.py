@@ -1,4 +1,5 @@
-"""Track and depth errors on synthetic clips, and a report of them (python -m recon.synthetic.evaluate).
+"""Track and depth errors on synthetic clips, and a report of them
+(python -m recon.synthetic.evaluate).
 
     python -m recon.synthetic.evaluate [--clips 14] [--frames 10] [--long 50] [--out figures.json]
 

@@ -103,7 +103,8 @@ class World:
 
 
 def _material(rng: np.random.Generator, pixel_size: float, photo_prob: float) -> Material:
-    """A random material whose texels look 0.3-1.5 pixels big where one pixel covers ``pixel_size``."""
+    """A random material whose texels look 0.3-1.5 pixels big where one pixel covers
+    ``pixel_size``."""
     tex = random_texture(rng, photo_prob)
     texel = pixel_size * _log_uniform(rng, 0.3, 1.5)
     tint = rng.uniform(0.85, 1.15, 3).astype(np.float32)

@@ -74,7 +74,8 @@ def _fmt(v: Any) -> str:
 
 
 def metric_rows(metrics: dict[str, Any], *, limit: int = 40) -> list[tuple[str, str]]:
-    """(dotted key, formatted value) rows of the scalars in ``metrics``; numeric lists are summarised."""
+    """(dotted key, formatted value) rows of the scalars in ``metrics``; numeric lists are
+    summarised."""
     rows: list[tuple[str, str]] = []
 
     def walk(prefix: str, value: Any) -> None:
@@ -127,7 +128,8 @@ def summary_markdown(scene: ViewerScene, shown: int | None = None) -> str:
             "raise --max-splats to show more" if shown == len(s) else "the slider above shows more"
         )
         notes.append(
-            f"Level of detail: showing {shown:,} of {drawable:,} Gaussians (random subsample); {more}."
+            f"Level of detail: showing {shown:,} of {drawable:,} Gaussians "
+            f"(random subsample); {more}."
         )
     if s.num_invalid:
         notes.append(f"{s.num_invalid:,} Gaussians with non-finite values are not shown.")
@@ -192,7 +194,8 @@ class Viewer:
             raise
 
     def _quiet(self) -> contextlib.AbstractContextManager:
-        """viser prints its banner and stop message whatever ``verbose`` says: swallow them when quiet."""
+        """viser prints its banner and stop message whatever ``verbose`` says: swallow them when
+        quiet."""
         return (
             contextlib.nullcontext()
             if self.config.verbose

@@ -125,7 +125,8 @@ def report_md(results: dict[str, Any]) -> str:
         "# Viewer: time to first frame",
         "",
         f"Machine: {results['machine']}. Browser: headless Chromium, software WebGL (SwiftShader).",
-        "Times from the start of loading; 'first frame' = first page screenshot with splats over 2% of the canvas.",
+        "Times from the start of loading; "
+        "'first frame' = first page screenshot with splats over 2% of the canvas.",
         "",
         "| " + " | ".join(c[1] for c in cols) + " |",
         "|" + "---|" * len(cols),

@@ -36,7 +36,8 @@ HIDE_NOTICES_CSS = (
 
 
 def find_chromium() -> str | None:
-    """Path of a Chromium executable: ``$STILLSPLAT_CHROMIUM``, else the first on PATH, else None."""
+    """Path of a Chromium executable: ``$STILLSPLAT_CHROMIUM``, else the first on PATH, else
+    None."""
     env = os.environ.get("STILLSPLAT_CHROMIUM")
     if env:
         return env if os.path.isfile(env) else None
@@ -54,7 +55,10 @@ def unavailable_reason() -> str | None:
     except ImportError:
         return "Python playwright is not installed (pip install 'stillsplat[browser]')"
     if find_chromium() is None:
-        return "no Chromium found (apt-get install chromium chromium-headless-shell fonts-liberation, or set STILLSPLAT_CHROMIUM)"
+        return (
+            "no Chromium found (apt-get install chromium chromium-headless-shell "
+            "fonts-liberation, or set STILLSPLAT_CHROMIUM)"
+        )
     return None
 
 
@@ -69,7 +73,8 @@ def free_port(host: str = "127.0.0.1") -> int:
 def headless_page(
     url: str, *, width: int = 1280, height: int = 800, timeout_s: float = 60.0
 ) -> Iterator[Any]:
-    """A playwright page of headless Chromium showing ``url``, its canvas present and "Connected"."""
+    """A playwright page of headless Chromium showing ``url``, its canvas present and
+    "Connected"."""
     from playwright.sync_api import sync_playwright
 
     reason = unavailable_reason()
@@ -185,7 +190,8 @@ def screenshot(
     min_coverage: float = 0.02,
     timeout_s: float = 180.0,
 ) -> dict[str, float]:
-    """Open ``viewer`` in headless Chromium, wait until the drawn scene settles, save a PNG of the page.
+    """Open ``viewer`` in headless Chromium, wait until the drawn scene settles, save a PNG of the
+    page.
 
     Returns wall-clock seconds from the call: ``connect_s`` (page connected) and ``frame_s``
     (settled frame covering ``min_coverage`` of the page left of the panel).

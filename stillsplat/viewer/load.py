@@ -171,7 +171,8 @@ def scene_extent(points: np.ndarray, *, max_samples: int = 100_000) -> tuple[np.
 
 
 def display_scale_for(radius: float) -> float:
-    """1 for a scene radius in SANE_RADIUS, else the power of ten that brings it near TARGET_RADIUS."""
+    """1 for a scene radius in SANE_RADIUS, else the power of ten that brings it near
+    TARGET_RADIUS."""
     if SANE_RADIUS[0] <= radius <= SANE_RADIUS[1]:
         return 1.0
     return float(10.0 ** round(math.log10(TARGET_RADIUS / radius)))
@@ -257,7 +258,8 @@ def read_points3d_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
                     raise ValueError("too few fields")
             except ValueError as e:
                 raise ViewerInputError(
-                    f"{path}:{lineno} is not a COLMAP points3D line (POINT3D_ID X Y Z R G B ERROR TRACK...): {e}; "
+                    f"{path}:{lineno} is not a COLMAP points3D line "
+                    f"(POINT3D_ID X Y Z R G B ERROR TRACK...): {e}; "
                     "delete the colmap folder or rerun the reconstruction"
                 ) from e
     points = np.array(xyz, np.float64).reshape(-1, 3)

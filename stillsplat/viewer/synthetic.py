@@ -22,7 +22,8 @@ from splatting.gaussians import logit, new_params, save_ply
 
 
 def _plane(rng: np.random.Generator, n: int, origin, u, v) -> tuple[np.ndarray, np.ndarray]:
-    """n points on origin + a*u + b*v, (a, b) uniform in [0, 1]^2; returns points [n, 3], ab [n, 2]."""
+    """n points on origin + a*u + b*v, (a, b) uniform in [0, 1]^2; returns points [n, 3], ab
+    [n, 2]."""
     ab = rng.uniform(size=(n, 2))
     pts = np.asarray(origin) + ab[:, :1] * np.asarray(u) + ab[:, 1:] * np.asarray(v)
     return pts, ab
@@ -166,7 +167,8 @@ def write_synthetic_out(
     for k, j in enumerate(np.flatnonzero(static)[::10]):
         r, g, b = (rgb[j] * 255).astype(int)
         lines.append(
-            f"{k + 1} {means[j, 0]:.6f} {means[j, 1]:.6f} {means[j, 2]:.6f} {r} {g} {b} 0.5 1 {k} 2 {k}"
+            f"{k + 1} {means[j, 0]:.6f} {means[j, 1]:.6f} {means[j, 2]:.6f} "
+            f"{r} {g} {b} 0.5 1 {k} 2 {k}"
         )
     atomic_write_text(out / "colmap" / "sparse" / "0" / "points3D.txt", "\n".join(lines) + "\n")
 

@@ -1,4 +1,5 @@
-"""The classifier-training command line: a tiny training run, then --validate-only on its weights."""
+"""The classifier-training command line: a tiny training run, then --validate-only on its
+weights."""
 
 import json
 import subprocess

@@ -1,5 +1,6 @@
 """A tiny pure-rotation clip for tests: views of a photograph at infinity (exact homographies),
-optionally with a textured object pasted at a fixed place in the image (a subject the camera follows)."""
+optionally with a textured object pasted at a fixed place in the image (a subject the camera
+follows)."""
 
 from __future__ import annotations
 

@@ -26,7 +26,8 @@ def _to_tensor(img: np.ndarray, size: int = 224) -> torch.Tensor:
 
 
 def test_imagenet_weights_are_real(lite0):
-    # a photo of a cat lands in ImageNet's domestic-cat classes 281-285; a cup of coffee in 967 (espresso)
+    # a photo of a cat lands in ImageNet's domestic-cat classes 281-285; a cup of coffee in 967
+    # (espresso)
     cat = lite0.classify(_to_tensor(skimage.data.chelsea())).softmax(-1)[0]
     assert 281 <= int(cat.argmax()) <= 285
     assert float(cat[281:286].sum()) > 0.5

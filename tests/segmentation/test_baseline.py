@@ -7,7 +7,8 @@ from segmentation.metrics import sequence_metrics
 
 
 def _panning_clip(n: int = 4):
-    """A photo panning right by 2 px per frame with a textured square moving down by 4 px per frame."""
+    """A photo panning right by 2 px per frame with a textured square moving down by 4 px per
+    frame."""
     bg = skimage.data.astronaut()  # 512 x 512
     patch = skimage.data.coffee()[100:160, 200:260]
     frames, masks = [], []

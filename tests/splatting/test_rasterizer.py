@@ -228,7 +228,8 @@ def test_projection_matches_pinhole_and_culls_near():
     )
     assert torch.allclose(m2[0], torch.tensor([100 * 0.25 + 50, 110 * -0.125 + 40]))
     assert valid.tolist() == [True, False]
-    # isotropic sigma = 0.1 at z = 2 with f = 100: 2D variance (f sigma / z)^2 + 0.3 (on-axis x-term)
+    # isotropic sigma = 0.1 at z = 2 with f = 100: 2D variance (f sigma / z)^2 + 0.3 (on-axis
+    # x-term)
     assert conics[0, 1].abs() > 0  # off-centre point: the Jacobian couples x and y
 
 

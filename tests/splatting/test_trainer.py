@@ -215,7 +215,8 @@ def test_loss_weights_exclude_pixels(dataset):
 @pytest.mark.slow
 def test_random_background_makes_a_covering_scene_opaque():
     # a wall behind the test scene covers every pixel, as a photograph's scene does: trained from
-    # half-transparent Gaussians against black, the model can leave its surfaces see-through; against
+    # half-transparent Gaussians against black, the model can leave its surfaces see-through;
+    # against
     # a random colour each iteration it cannot
     g = torch.Generator().manual_seed(3)
     ys, xs = torch.meshgrid(torch.linspace(-4, 4, 24), torch.linspace(-4, 4, 24), indexing="ij")

@@ -30,7 +30,10 @@ def test_benchmark_without_browser_writes_results(tmp_path):
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc (Linux)")
 def test_descendants_cpu_counts_a_busy_child():
-    code = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.4: pass\nprint(1, flush=True)\ntime.sleep(30)"
+    code = (
+        "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.4: pass\n"
+        "print(1, flush=True)\ntime.sleep(30)"
+    )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "1"  # the child has burnt its CPU time

@@ -103,7 +103,8 @@ def test_level_of_detail_cap_subsamples_and_is_seeded():
 
 
 def test_tiny_scene_is_scaled_and_sizes_fit_float16(tmp_path):
-    # a scene 1e-3 units across with Gaussians of 1e-9: float16 variances underflow even when scaled up
+    # a scene 1e-3 units across with Gaussians of 1e-9: float16 variances underflow even when scaled
+    # up
     p = new_params(torch.randn(500, 3) * 1e-3, torch.rand(500, 3), torch.full((500, 3), 1e-9))
     save_ply(p, tmp_path / "tiny.ply")
     scene = load_viewer_scene(tmp_path / "tiny.ply", QUIET)
