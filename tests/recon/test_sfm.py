@@ -139,15 +139,14 @@ def test_camera_translation_synthetic_clip():
     assert err["tdir_err_deg_median"] <= 5.0, err
 
 
-@pytest.mark.slow
-def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
-    """When every path fails, one that failed only the point count is used, not rotation-only."""
+def _orbit_clip(num_frames: int):
+    """A photo-textured orbit with one moving object, at 240x144."""
     from recon.synthetic import make_clip
 
-    clip = make_clip(
+    return make_clip(
         1,
         camera_motion="orbit",
-        num_frames=12,
+        num_frames=num_frames,
         photo_prob=1.0,
         focal_range=(0.6, 1.0),
         object_size_range=(0.1, 0.3),
@@ -156,6 +155,12 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
         width=240,
         height=144,
     )
+
+
+@pytest.mark.slow
+def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
+    """When every path fails, one that failed only the point count is used, not rotation-only."""
+    clip = _orbit_clip(12)
     cfg = CameraConfig(
         num_threads=1, paths=("incremental", "rotation_only"), incremental_seeds=1, min_points=10**6
     )
@@ -174,21 +179,9 @@ def test_a_model_short_only_of_points_beats_the_rotation_only_fallback():
 def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     """With SIFT capped at 40 features a frame no SIFT path registers the clip; the same paths on
     the dense tracks (exact ones here) do, and recover the cameras."""
-    from recon.synthetic import make_clip
     from recon.types import Tracks
 
-    clip = make_clip(
-        1,
-        camera_motion="orbit",
-        num_frames=10,
-        photo_prob=1.0,
-        focal_range=(0.6, 1.0),
-        object_size_range=(0.1, 0.3),
-        num_objects=1,
-        jitter_prob=0.0,
-        width=240,
-        height=144,
-    )
+    clip = _orbit_clip(10)
     ys, xs = np.mgrid[1:144:3, 1:240:3]
     queries = np.concatenate(
         [np.stack([np.full(xs.size, f), xs.ravel() + 0.5, ys.ravel() + 0.5], 1) for f in (0, 5, 9)]

@@ -34,6 +34,12 @@ def _grid_window(prob_fn, h=40, w=60, step=4):
     return wf, prob_fn(xy).astype(np.float32)
 
 
+def _subset(wf, keep):
+    """The window's tracks where ``keep`` [K] is true."""
+    ids, xy, vis, traj, sem = (a[keep] for a in (wf.track_ids, wf.xy, wf.visible, wf.traj, wf.sem))
+    return WindowFeatures(wf.frames, wf.ref, ids, xy, vis, traj, sem)
+
+
 def test_coarse_probabilities_interpolate_between_tracks():
     # left half of the tracks dynamic (p = 1), right half static (p = 0)
     wf, p = _grid_window(lambda xy: (xy[:, 0] < 30).astype(float))
@@ -48,15 +54,7 @@ def test_coarse_probabilities_interpolate_between_tracks():
 def test_coarse_probabilities_are_zero_far_from_tracks():
     wf, p = _grid_window(lambda xy: np.ones(len(xy)))
     keep = wf.xy[:, 0, 0] < 20
-    wf = WindowFeatures(
-        wf.frames,
-        wf.ref,
-        wf.track_ids[keep],
-        wf.xy[keep],
-        wf.visible[keep],
-        wf.traj[keep],
-        wf.sem[keep],
-    )
+    wf = _subset(wf, keep)
     out = coarse_probabilities([wf], [p[keep]], 2, 40, 60, sigma=2.0)
     assert out[0, :, :18].min() > 0.99
     assert out[0, :, 35:].max() == 0.0
@@ -67,15 +65,7 @@ def test_edge_aware_splat_stops_at_colour_edges():
     # the image is red up to x = 24 and blue beyond
     wf, p = _grid_window(lambda xy: (xy[:, 0] < 20).astype(float))
     keep = (wf.xy[:, 0, 0] < 20) | (wf.xy[:, 0, 0] > 40)
-    wf = WindowFeatures(
-        wf.frames,
-        wf.ref,
-        wf.track_ids[keep],
-        wf.xy[keep],
-        wf.visible[keep],
-        wf.traj[keep],
-        wf.sem[keep],
-    )
+    wf = _subset(wf, keep)
     guide = np.zeros((2, 40, 60, 3), np.uint8)
     guide[..., :24, :] = (200, 30, 30)
     guide[..., 24:, :] = (30, 30, 200)
