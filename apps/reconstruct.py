@@ -4,11 +4,12 @@
                                [--masks pred|gt|none] [--set KEY=VALUE ...]
     python apps/reconstruct.py --demo [--out OUT]
 
-SCENE is a folder of frames (*.jpg / *.png, sorted by name), a folder with images/ and optional
-masks/, a DAVIS-style root with --set scene.sequence=NAME (or its JPEGImages/480p/NAME folder), or
-a video file. --masks: pred = predicted dynamic masks (default), gt = the scene's ground-truth
-masks, none = plain 3DGS. Stages are resumable: rerunning the same command reuses finished stages
-(--force recomputes everything). The outputs are described in README.md.
+SCENE is a folder of frames (*.jpg, *.png, *.tif, *.webp, *.bmp; sorted by name), a folder with
+images/ and optional masks/, a DAVIS-style root with --set scene.sequence=NAME (or its
+JPEGImages/480p/NAME folder), or a video file. --masks: pred = predicted dynamic masks (default),
+gt = the scene's ground-truth masks, none = plain 3DGS. Stages are resumable: rerunning the same
+command reuses finished stages (--force recomputes everything). The outputs are described in
+README.md.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import _bootstrap  # noqa: F401
 
+from common.atomic import describe_os_error
 from common.config import ConfigError, add_config_arguments, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,12 +93,11 @@ def main(argv: list[str] | None = None) -> int:
             name = cfg.scene.sequence or (scene.stem if scene.is_file() else scene.resolve().name)
             out = args.out or Path("out") / name
             metrics = run_pipeline(scene, out, cfg, force=args.force, quiet=args.quiet)
-    except (
-        PipelineError,
-        ValueError,
-        OSError,
-    ) as e:  # OSError: missing files, permissions, a full disk
+    except (PipelineError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # a file that went missing, permissions, a full disk
+        print(f"error: {describe_os_error(e)}", file=sys.stderr)
         return 1
     if not args.quiet:
         keys = (

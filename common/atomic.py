@@ -6,6 +6,7 @@ An interrupted process leaves either the old file or the new one, never half of 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -90,6 +91,29 @@ def remove_leftovers(folder: str | Path) -> list[Path]:
             p.unlink()
         removed.append(p)
     return removed
+
+
+_ERRNO_HINTS = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is used up",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+    errno.EROFS: "the file system is read-only",
+    errno.EEXIST: "a file is in the way",
+    errno.ENOTDIR: "a file stands where a folder is needed",
+    errno.EISDIR: "a folder stands where a file is needed",
+    errno.ENAMETOOLONG: "the name is too long",
+}
+
+
+def describe_os_error(e: OSError) -> str:
+    """What went wrong, in words, and where: ``"permission denied (OUT/.config.yaml.x.tmp)"``
+    instead of ``"[Errno 13] Permission denied: 'OUT/.config.yaml.x.tmp'"``."""
+    what = _ERRNO_HINTS.get(e.errno or -1) or (e.strerror or str(e)).lower()
+    where = e.filename if e.filename is not None else None
+    if e.filename2 is not None:
+        where = f"{e.filename} -> {e.filename2}"
+    return f"{what} ({where})" if where is not None else what
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

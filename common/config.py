@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import types
 import typing
 from pathlib import Path
@@ -196,7 +197,14 @@ def load_config(
         node = data
         for i, k in enumerate(keys[:-1]):
             if not isinstance(node.get(k), dict):
-                raise ConfigError(f"override {text!r}: {'.'.join(keys[: i + 1])} is not a section")
+                where = ".".join(keys[: i + 1])
+                sections = sorted(name for name, v in node.items() if isinstance(v, dict))
+                close = difflib.get_close_matches(k, sections, n=1)
+                hint = f"did you mean {'.'.join([*keys[:i], close[0]])}? " if close else ""
+                raise ConfigError(
+                    f"override {text!r}: {where} is not a section; {hint}sections here: "
+                    f"{', '.join(sections) or 'none'}"
+                )
             node = node[k]
         if keys[-1] not in node:
             valid = sorted(node)

@@ -160,6 +160,22 @@ def _natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+_PYCOLMAP_LOG_SET = False
+
+
+def load_pycolmap():
+    """The ``pycolmap`` module, its log (glog) sent to stderr at warning level and up instead of
+    to ``*.INFO`` / ``*.WARNING`` files in the system temp folder, which glog writes by default."""
+    import pycolmap
+
+    global _PYCOLMAP_LOG_SET
+    if not _PYCOLMAP_LOG_SET:
+        pycolmap.logging.logtostderr = True
+        pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), 1)
+        _PYCOLMAP_LOG_SET = True
+    return pycolmap
+
+
 def read_colmap(folder: str | Path) -> tuple[Cameras, SparsePoints]:
     """Read a COLMAP model (text or binary) into ``Cameras`` (frames sorted by image name) + points.
 
@@ -167,7 +183,7 @@ def read_colmap(folder: str | Path) -> tuple[Cameras, SparsePoints]:
     model has non-zero distortion it is recorded in ``info["distortion"]`` and otherwise ignored.
     All cameras must share one image size.
     """
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     folder = Path(folder)
     if not any((folder / f"cameras.{ext}").is_file() for ext in ("txt", "bin")):

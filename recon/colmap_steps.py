@@ -14,9 +14,7 @@ must pass, is decided in ``recon.sfm``; this module only drives COLMAP.
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +23,7 @@ from typing import Any
 import cv2  # load OpenCV before pycolmap: the other order breaks cv2's PNG writer (zlib clash)
 import numpy as np
 
-from recon.colmap_io import points_from_reconstruction
+from recon.colmap_io import load_pycolmap, points_from_reconstruction
 from recon.morphology import dilate_masks
 from recon.poses import Model
 from recon.tracks import masks_at_tracks
@@ -36,38 +34,33 @@ MAPPERS = ("incremental", "fixed_focal", "global")
 
 @contextlib.contextmanager
 def quiet_colmap(verbose: bool) -> Iterator[None]:
-    """COLMAP's log at error level only inside the block, unless ``verbose``."""
-    import pycolmap
+    """COLMAP's log at fatal level only inside the block (failures are recorded in
+    ``Cameras.info`` instead), or all of it when ``verbose``."""
+    pycolmap = load_pycolmap()
 
     old = pycolmap.logging.minloglevel
-    if not verbose:
-        pycolmap.logging.minloglevel = 3  # failures are recorded in Cameras.info instead
+    pycolmap.logging.minloglevel = 0 if verbose else 3
     try:
         yield
     finally:
         pycolmap.logging.minloglevel = old
 
 
-def bundle_adjust(rec, options, verbose: bool = False) -> None:
-    """``pycolmap.bundle_adjustment`` logs at INFO whatever the log level (and resets it to 0):
-    keep the caller's level, and send the C++ stderr to /dev/null unless ``verbose``."""
-    import pycolmap
-
-    level = pycolmap.logging.minloglevel
-    saved = None
-    if not verbose:
-        sys.stderr.flush()
-        saved = os.dup(2)
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, 2)
-        os.close(devnull)
-    try:
-        pycolmap.bundle_adjustment(rec, options)
-    finally:
-        if saved is not None:
-            os.dup2(saved, 2)
-            os.close(saved)
-        pycolmap.logging.minloglevel = level
+def bundle_adjust(rec, options) -> None:
+    """Bundle-adjust ``rec`` in place as ``pycolmap.bundle_adjustment`` does (every registered
+    image, the gauge fixed by two cameras, observations behind a camera dropped first), without
+    calling it: it resets glog's flags, after which glog writes log files into the system temp
+    folder. On one thread the two give the same result bit for bit."""
+    pycolmap = load_pycolmap()
+    if rec.num_reg_frames() == 0:
+        return
+    pycolmap.ObservationManager(rec).filter_observations_with_negative_depth()
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    rec.update_point_3d_errors()
 
 
 @dataclass(frozen=True)
@@ -93,7 +86,7 @@ def extract_and_match(
 ) -> dict[str, float]:
     """SIFT features of every frame into ``wd/database.db`` (one shared camera), matched
     sequentially; returns the threshold used and the median feature count per image."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     img_dir, mask_dir, db = wd / "images", wd / "masks", wd / "database.db"
     for p in (img_dir, mask_dir):
@@ -167,7 +160,7 @@ def write_track_database(
     dense tracks (seen in 3+ frames, outside the grown masks when known) as the keypoints and
     the tracks seen in both frames of each sequential pair as its matches, verified by COLMAP
     as the SIFT matches are."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     xy, vis = tracks.xy, tracks.visible.copy()
     n = len(xy)
@@ -224,7 +217,7 @@ def focal_guess(
     """Focal length from COLMAP's verified two-view geometries: the fundamental matrices of
     the general pairs when they dominate (a translating camera), else the homographies of
     the panoramic pairs (a rotating camera), else the prior 1.2 max(W, H)."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     from recon.focal import focal_from_fundamentals, focal_from_homographies
 
@@ -269,7 +262,7 @@ def focal_guess(
 def set_fixed_focal(db_path: Path, focal: float) -> None:
     """Set the database cameras' focal length (and zero distortion) as a prior the mapping
     starts from (and keeps, on the fixed-focal path)."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -298,7 +291,7 @@ def run_mapper(
     """Map ``wd/db_name`` with one of ``MAPPERS`` (``fixed_focal``: incremental with the focal
     length and distortion fixed); the model is written to ``wd/sparse_<label>_<seed>[_k]``.
     Returns the reconstruction with the most registered images, then points."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     if mapper not in MAPPERS:
         raise ValueError(f"run_mapper: unknown mapper {mapper!r}; choose from {list(MAPPERS)}")
@@ -337,9 +330,9 @@ def extra_params(rec) -> list[float]:
     return [float(cam.params[i]) for i in cam.extra_params_idxs()]
 
 
-def pinhole_adjust(rec, verbose: bool = False) -> None:
+def pinhole_adjust(rec) -> None:
     """Zero the distortion of every camera and bundle-adjust with it fixed (focal length free)."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     for cam in rec.cameras.values():
         params = np.array(cam.params, dtype=np.float64)
@@ -348,7 +341,7 @@ def pinhole_adjust(rec, verbose: bool = False) -> None:
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_extra_params = False
     ba.print_summary = False
-    bundle_adjust(rec, ba, verbose)
+    bundle_adjust(rec, ba)
 
 
 def release_focal(
@@ -357,14 +350,13 @@ def release_focal(
     *,
     min_gain: float,
     f_over_w_range: tuple[float, float],
-    verbose: bool = False,
 ) -> dict[str, Any]:
     """Bundle-adjust a fixed-focal model with the focal length free; keep the result only when
     the data clearly prefer it (the reprojection error drops by ``min_gain``) and it stays
     plausible. A pan leaves the focal length unobservable (the error barely changes); a
     wide-angle clip with parallax pulls it to its true value. Returns ``{"focal_release":
     figures}``, plus ``"reconstruction"`` (the adjusted copy) when it is kept."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     before = float(rec.compute_mean_reprojection_error())
     f_before = float(next(iter(rec.cameras.values())).focal_length)
@@ -372,7 +364,7 @@ def release_focal(
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_extra_params = False
     ba.print_summary = False
-    bundle_adjust(trial, ba, verbose)
+    bundle_adjust(trial, ba)
     after = float(trial.compute_mean_reprojection_error())
     f_after = float(next(iter(trial.cameras.values())).focal_length)
     lo, hi = f_over_w_range

@@ -4,7 +4,7 @@ present.
 
 Accepted forms of ``path`` (see DESIGN.md, "SCENE may be"):
 
-- a folder of frames (``*.jpg`` / ``*.jpeg`` / ``*.png``, natural sort by name,
+- a folder of frames (``*.jpg``, ``*.png``, ``*.tif``, ``*.webp``, ``*.bmp``; natural sort by name,
   so ``f2`` < ``f10``);
 - a DAVIS-style root with ``sequence`` set (``ROOT/JPEGImages/480p/<seq>``, ground-truth masks from
   ``ROOT/Annotations/480p/<seq>`` when present), or the ``JPEGImages/<res>/<seq>`` folder itself;
@@ -30,10 +30,12 @@ import numpy as np
 
 from recon.types import Cameras, SparsePoints, Video
 
-IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+# what OpenCV decodes as still images
+IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp")
 VIDEO_EXTS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".gif")
 COLMAP_MODEL_DIRS = ("sparse/0", "colmap/sparse/0", "sparse")
 MASK_DIRS = ("masks", "Annotations")
+_EXT_LIST = ", ".join(f"*{e}" for e in IMAGE_EXTS)
 
 
 class SceneError(ValueError):
@@ -86,14 +88,13 @@ def load_scene(path: str | Path, cfg: SceneConfig | None = None, **overrides) ->
         return _load_video_file(path, cfg, notes)
 
     frames_dir, masks_dir, colmap_root = _resolve_folder(path, cfg, notes)
-    files = _list_images(frames_dir, notes)
-    files = _select(files, cfg, frames_dir)
+    every_frame = _list_images(frames_dir, notes)
+    files = _select(every_frame, cfg, frames_dir)
     frames, full_size = _read_frames(files, notes, cfg.width)
-    gt_full = (
-        _read_masks(masks_dir, files, full_size, notes)
-        if masks_dir is not None and cfg.load_masks
-        else None
-    )
+    gt_full = None
+    if masks_dir is not None and cfg.load_masks:
+        gt_full = _read_masks(masks_dir, files, full_size, notes)
+        _note_unmatched_masks(masks_dir, every_frame, notes)
     video = _make_video(frames, [f.name for f in files], gt_full, full_size, str(frames_dir), None)
 
     cameras = points = None
@@ -167,7 +168,7 @@ def _list_images(folder: Path, notes: list[str]) -> list[Path]:
         else:
             found = " It is empty."
 
-        raise SceneError(f"no *.jpg / *.png frames in {folder}.{found}{hint}")
+        raise SceneError(f"no image frames ({_EXT_LIST}) in {folder}.{found}{hint}")
     if others:
         notes.append(
             f"ignored {len(others)} non-image file(s) in {folder}: "
@@ -311,6 +312,21 @@ def _read_masks(
         out[i] = _mask_pixels(m)
     notes.append(f"ground-truth masks read from {masks_dir}")
     return out
+
+
+def _note_unmatched_masks(masks_dir: Path, frames: list[Path], notes: list[str]) -> None:
+    """A note on the mask files that belong to no frame of the folder (a typo, another clip)."""
+    used = {_find_mask(masks_dir, f) for f in frames}
+    masks = sorted(
+        (p for p in masks_dir.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
+        key=lambda p: _natural_key(p.name),
+    )
+    unmatched = [p.name for p in masks if p not in used]
+    if unmatched:
+        notes.append(
+            f"ignored {len(unmatched)} mask file(s) in {masks_dir} that match no frame "
+            f"(first: {unmatched[0]}; a frame's mask is named like the frame, as .png)"
+        )
 
 
 def _mask_pixels(m: np.ndarray) -> np.ndarray:

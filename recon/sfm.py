@@ -428,6 +428,7 @@ class _PathSearch:
         paths = [p for p in cfg.paths if p != "rotation_only"]
         if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
             info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
+            info["motion_kind"] = "still"
             return []
         if "rotation_only" in cfg.paths and paths and cfg.pan_min_inlier_frac <= 1:
             # A pure pan: structure from motion has no baseline (its focal length is unobservable
@@ -442,6 +443,7 @@ class _PathSearch:
                     f"the camera only rotates: a rotation explains {frac:.0%} of the matches "
                     f"(median residual {res:.2f} px)"
                 )
+                info["motion_kind"] = "rotation"
                 return []
         return paths
 
@@ -563,7 +565,7 @@ class _PathSearch:
             and rec.num_reg_images() >= 2
             and abs(k1) < cfg.max_abs_k1
         ):
-            pinhole_adjust(rec, cfg.verbose)
+            pinhole_adjust(rec)
         notes: dict[str, Any] = {}
         if (
             base == "fixed_focal"
@@ -576,7 +578,6 @@ class _PathSearch:
                 self.video.width,
                 min_gain=cfg.release_focal_gain,
                 f_over_w_range=cfg.f_over_w_range,
-                verbose=cfg.verbose,
             )
             rec = notes.pop("reconstruction", rec)
         model = reconstruction_to_model(rec, len(self.video))

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from recon.colmap_io import load_pycolmap
 from recon.colmap_steps import bundle_adjust, quiet_colmap
 from recon.evaluate import rotation_differences_deg
 from recon.morphology import dilate_masks
@@ -115,7 +116,7 @@ def _track_reconstruction(
 ):
     """A pycolmap reconstruction of the cameras (PINHOLE, one per frame) and the tracks ``keep``
     (positions xy [N, K, 2], visible [N, K]) as points at X [K, 3]; returns it and the point ids."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     n = len(cameras)
     K, T = cameras.K, cameras.T_cam_world
@@ -151,7 +152,7 @@ def _track_reconstruction(
 def _adjust(rec, pids: list[int], cfg: TrackBAConfig) -> np.ndarray:
     """Bundle-adjust ``rec`` in place under a Cauchy loss, intrinsics fixed: the points alone
     first (returned [P, 3]: the best the input poses can do), then poses and points together."""
-    import pycolmap
+    pycolmap = load_pycolmap()
 
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = False

@@ -25,7 +25,13 @@ from recon.evaluate import camera_errors
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
 from splatting.losses import psnr, ssim
-from stillsplat.pipeline import PipelineConfig, read_images, resize_stack, run_pipeline
+from stillsplat.pipeline import (
+    PipelineConfig,
+    prepare_output_folder,
+    read_images,
+    resize_stack,
+    run_pipeline,
+)
 
 
 @dataclass
@@ -59,6 +65,7 @@ def run_demo(
 ) -> dict:
     """Generate the demo clip (deterministic in cfg.seed), reconstruct it, add the truth metrics."""
     out = Path(out)
+    prepare_output_folder(out)
     d = cfg.demo
     width = cfg.scene.width or 427
     height = d.height or int(round(width * 240 / 427))

@@ -18,7 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import shutil
+import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -32,14 +35,17 @@ from common.atomic import (
     atomic_save_npz,
     atomic_write_image,
     atomic_write_json,
+    describe_os_error,
     read_json,
     remove_leftovers,
 )
+from common.caches import route_library_caches
 from common.config import save_config, to_dict
 from common.threads import warm_up as warm_up_threads
 from recon.depth import DepthConfig, estimate_depth
 from recon.morphology import dilate_masks
-from recon.scene_io import SceneConfig, load_scene
+from recon.pose_checks import track_support_of
+from recon.scene_io import Scene, SceneConfig, load_scene
 from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
@@ -80,6 +86,13 @@ class PipelineConfig:
 # than the cameras do (recon.pose_checks.track_support; docs/cameras.md)
 TRACK_SUPPORT_GAP = 0.2
 LONG_CLIP_FRAMES = 150  # above this many frames the pipeline suggests keeping fewer
+# the masks stage warns when the predicted masks cover at least this share of the image border
+# and at least twice their share of the whole image: what moves against the cameras then
+# surrounds the frame, as the static background does when the cameras follow a moving object that
+# fills most of it (moving objects themselves rarely cover the border: at most 11% of it in the
+# ground truth of the DAVIS-2016 sequences)
+BORDER_MASK_SHARE = 0.4
+BORDER_BAND = 0.05  # the border: the pixels within this share of max(W, H) of an edge
 
 
 class PipelineError(RuntimeError):
@@ -113,6 +126,37 @@ def resize_stack(a: np.ndarray, width: int, height: int, interp: int) -> np.ndar
     return np.stack([cv2.resize(x, (width, height), interpolation=interp) for x in a])
 
 
+def border_share(masks: np.ndarray) -> tuple[float, float]:
+    """(share of the border pixels, share of all pixels) that ``masks`` [N, H, W] cover, over
+    all frames; the border is the band of ``BORDER_BAND`` x max(W, H) along the edges."""
+    n, h, w = masks.shape
+    r = max(1, int(round(BORDER_BAND * max(h, w))))
+    band = np.zeros((h, w), bool)
+    band[:r] = band[-r:] = True
+    band[:, :r] = band[:, -r:] = True
+    return float(masks[:, band].mean()), float(masks.mean())
+
+
+def prepare_output_folder(out: Path) -> None:
+    """Create ``out`` and its ``cache/`` and check that files can be written there; a
+    :class:`PipelineError` that says what is wrong otherwise."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise PipelineError(
+            f"the output folder {out} is a file: give --out a folder (it is created if missing)"
+        )
+    try:
+        (out / "cache").mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", suffix=".tmp", dir=out / "cache")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise PipelineError(
+            f"cannot write the output folder {out}: {describe_os_error(e)}; choose another --out "
+            "or make it writable"
+        ) from e
+
+
 # ---------------------------------------------------------------------------------------------
 # the pipeline
 
@@ -131,7 +175,7 @@ class Pipeline:
         self.scene_path = Path(self.scene_path)
         if self.cfg.masks not in ("pred", "gt", "none"):
             raise PipelineError(f"masks must be pred, gt or none, got {self.cfg.masks!r}")
-        self.runner = StageRunner(self.out, force=self.force, log=self._log)
+        self.runner = StageRunner(self.out, force=self.force, log=self._log, warn=self._warn)
         self.fp: dict[str, str] = {}
         self.flows: dict = {}  # optical flows computed by the tracks stage, reused by depth
 
@@ -139,22 +183,20 @@ class Pipeline:
         if not self.quiet:
             print(msg, flush=True)
 
+    def _warn(self, msg: str) -> None:
+        """What the user must see, also with ``quiet``: on stderr."""
+        print(msg, file=sys.stderr, flush=True)
+
     # -- stages ---------------------------------------------------------------------------------
 
     def run(self) -> dict:
+        route_library_caches()  # before torch's optimisers import torch._dynamo (common/caches.py)
         warm_up_threads()  # before any stage's torch work (common/threads.py)
-        self.out.mkdir(parents=True, exist_ok=True)
-        # the folders the stages write into (what is written inside a temporary folder goes with it)
-        leftovers = remove_leftovers(self.out) + remove_leftovers(self.out / "cache")
-        if leftovers:
-            self._log(f"[out] removed {len(leftovers)} temporary file(s) of an interrupted run")
+        # everything that can be checked is checked before anything is written
+        scene = self._load_scene()
+        self._prepare_out()
         save_config(self.cfg, self.out / "config.yaml")
-        video = self.stage_frames()
-        if self.cfg.masks == "gt" and video.gt_masks is None:
-            raise PipelineError(
-                f"--masks gt needs ground-truth masks, but {self.scene_path} has none "
-                "(expected masks/ beside images/, or a DAVIS Annotations folder)"
-            )
+        video = self.stage_frames(scene)
         tracks = self.stage_tracks(video)
         cameras, points = self.stage_cameras(video, tracks)
         depth = self.stage_depth(video, cameras)
@@ -163,11 +205,29 @@ class Pipeline:
         self.stage_renders(cameras)
         return self.stage_metrics(video, cameras, masks)
 
-    def stage_frames(self) -> Video:
+    def _load_scene(self) -> Scene:
+        """The scene, checked against the run's settings (it is read before OUT is touched)."""
         scene = load_scene(self.scene_path, self.cfg.scene)
         video = scene.video
         if len(video) < 2:
             raise PipelineError(f"{self.scene_path}: need at least 2 frames, got {len(video)}")
+        if self.cfg.masks == "gt" and video.gt_masks is None:
+            raise PipelineError(
+                f"--masks gt needs ground-truth masks, but {self.scene_path} has none "
+                "(expected masks/ beside images/, or a DAVIS Annotations folder)"
+            )
+        return scene
+
+    def _prepare_out(self) -> None:
+        """Create OUT (and check that it can be written), then remove what killed writers left."""
+        prepare_output_folder(self.out)
+        # the folders the stages write into (what is written inside a temporary folder goes with it)
+        leftovers = remove_leftovers(self.out) + remove_leftovers(self.out / "cache")
+        if leftovers:
+            self._log(f"[out] removed {len(leftovers)} temporary file(s) of an interrupted run")
+
+    def stage_frames(self, scene: Scene) -> Video:
+        video = scene.video
         # the content, not the folder's path: a scene rewritten in place must not reuse stages, and
         # a scene moved or copied elsewhere (same frames, masks and COLMAP model) reuses them all
         content = hashlib.sha1(np.ascontiguousarray(video.frames).data)
@@ -207,7 +267,8 @@ class Pipeline:
             )
             return {"frames": len(video)}  # the notes are in scene.json, which follows a move
 
-        self.runner.run("frames", fp, [self.out / "frames", self.out / "scene.json"], run)
+        outputs = [self.out / "frames", self.out / "scene.json"]
+        self.runner.run("frames", fp, outputs, run)
         for note in scene.notes:  # conversions and choices made while loading (also in scene.json)
             self._log(f"[frames] {note}")
         if len(video) > LONG_CLIP_FRAMES:
@@ -217,10 +278,9 @@ class Pipeline:
                 "for a first look keep fewer with --set scene.stride=K or --set scene.max_frames=N"
             )
         info = read_json(self.out / "scene.json")
-        if any(
-            info.get(k) != v for k, v in current.items()
-        ):  # reused from the scene's old location
+        if any(info.get(k) != v for k, v in current.items()):  # reused from the scene's old place
             atomic_write_json(self.out / "scene.json", {**info, **current})
+            self.runner.refresh("frames", outputs)
         return video
 
     def _geometry_source(self, name: str, files: list[str]) -> bool:
@@ -281,12 +341,23 @@ class Pipeline:
                 cams.info.setdefault("path", "colmap_model")
             else:
                 masks = video.gt_masks if use_gt else None
-                cams, pts = estimate_cameras(
-                    video, self.cfg.cameras, masks=masks, progress=not self.quiet, tracks=tracks
+                # COLMAP's scratch folder lives in OUT/cache, named as the other temporary files
+                # so that a later run removes it when a kill leaves it behind
+                scratch = tempfile.TemporaryDirectory(
+                    prefix=".sfm.", suffix=".tmp", dir=self.out / "cache"
                 )
+                with scratch as workdir:
+                    cams, pts = estimate_cameras(
+                        video,
+                        self.cfg.cameras,
+                        masks=masks,
+                        workdir=workdir,
+                        progress=not self.quiet,
+                        tracks=tracks,
+                    )
             from recon.colmap_io import write_colmap_text
 
-            support = self._track_support(cams, pts, tracks)
+            support = track_support_of(tracks.xy, tracks.visible, cams.K, cams.T_cam_world, pts.xyz)
             cams.info["track_support"] = support
             cams.save(self.out / "cameras.json")
             atomic_save_npz(self.out / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
@@ -301,24 +372,32 @@ class Pipeline:
 
         self.runner.run("cameras", fp, files, run)
         cams = Cameras.load(self.out / "cameras.json")
+        self._camera_notes(cams)  # also when the stage is reused
         with np.load(self.out / "points.npz") as d:
             pts = SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
         return cams, pts
 
-    def _track_support(self, cams: Cameras, pts: SparsePoints, tracks: Tracks) -> dict:
-        """recon.pose_checks.track_support of the cameras on the tracks, with a warning when a
-        rigid two-view model explains clearly more of the tracks than the cameras do."""
-        from recon.pose_checks import track_support_of
-
-        support = track_support_of(tracks.xy, tracks.visible, cams.K, cams.T_cam_world, pts.xyz)
-        c, f = support["cameras"], support["fundamental"]
-        if c is not None and f - c > TRACK_SUPPORT_GAP:
+    def _camera_notes(self, cams: Cameras) -> None:
+        """What the user should know about the cameras, computed or reused: a camera that does
+        not translate, the estimate's warnings, and poses that explain the tracks poorly."""
+        info = cams.info
+        kind = info.get("motion_kind")
+        if kind in ("still", "rotation"):
             self._log(
+                f"[cameras] {info.get('reason')}: the scene is seen from one point, so nothing is "
+                "triangulated; the static model is a panorama on a far shell (depth and parallax "
+                "are not observable)"
+            )
+        for warning in info.get("warnings", []):
+            self._warn(f"[cameras] warning: {warning}")
+        support = info.get("track_support") or {}
+        c, f = support.get("cameras"), support.get("fundamental")
+        if c is not None and f is not None and f - c > TRACK_SUPPORT_GAP:
+            self._warn(
                 f"[cameras] warning: the poses explain {c:.0%} of the tracks between frame pairs, "
                 f"a rigid two-view model {f:.0%}: static structure with parallax may be masked as "
                 "moving (docs/cameras.md)"
             )
-        return support
 
     def stage_depth(self, video: Video, cameras: Cameras) -> Depth:
         fp = fingerprint("depth", self.fp["cameras"], self.fp["tracks"], to_dict(self.cfg.depth))
@@ -378,7 +457,23 @@ class Pipeline:
 
         self.runner.run("masks", fp, files, run)
         with np.load(self.out / "masks.npz") as d:
-            return Masks(coarse=d["coarse"].astype(np.float32), final=d["final"])
+            masks = Masks(coarse=d["coarse"].astype(np.float32), final=d["final"])
+        if mode == "pred":
+            self._mask_notes(masks.final)
+        return masks
+
+    def _mask_notes(self, final: np.ndarray) -> None:
+        """A warning when the masks surround the frame (computed or reused masks alike)."""
+        border, whole = border_share(final)
+        if border >= BORDER_MASK_SHARE and border >= 2 * whole:
+            self._warn(
+                f"[masks] warning: the masks cover {border:.0%} of the image border but "
+                f"{whole:.0%} of the image: what moves against the cameras surrounds the frame. "
+                "If that is the static background, the cameras followed a moving object that "
+                "fills most of the frame and the static model holds that object; give masks "
+                "(masks/ beside images/, 255 = moving) or a clip that shows more of the static "
+                "scene"
+            )
 
     def _train_size(self, video: Video) -> tuple[int, int]:
         w = self.cfg.splat.width or video.width
@@ -438,7 +533,14 @@ class Pipeline:
             )
             tcfg = dataclasses.replace(sc.train, seed=seed)
             ckpt.parent.mkdir(parents=True, exist_ok=True)
+            if ckpt.is_file():
+                self._log(f"[splat] resuming the interrupted training from {ckpt}")
             res = train(params, views, tcfg, checkpoint=ckpt, progress=not self.quiet, desc="splat")
+            if res.resumed_from:
+                self._log(
+                    f"[splat] the training went on from step {res.resumed_from} of "
+                    f"{tcfg.iterations}"
+                )
             save_ply(res.params, path)
             if tcfg.pose_refine:
                 # the trained views get their refined poses, the frames skipped by

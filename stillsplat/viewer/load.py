@@ -279,14 +279,33 @@ def _ply_has_staticness(path: Path) -> bool:
     return False
 
 
-def _load_gaussians(path: Path) -> tuple[Gaussians, bool]:
+def _load_gaussians(path: Path, root: Path) -> tuple[Gaussians, bool]:
+    """The Gaussians of ``path``; an error says how to get a readable file: the splat stage run
+    again for an output folder (``root``), another file otherwise."""
     try:
         params = load_ply(path)
     except (OSError, ValueError, KeyError) as e:
+        if root.is_dir():
+            source = _scene_source(root)
+            command = f"python apps/reconstruct.py {source or 'SCENE'} --out {root}"
+            raise ViewerInputError(
+                f"{e}; the output folder's model is damaged (an interrupted or failed write): "
+                f"run the reconstruction again into it ({command}, with the same options), which "
+                "recomputes its splat stage"
+            ) from e
         raise ViewerInputError(
             f"{e}; pass an INRIA-layout 3DGS PLY (x y z f_dc_* opacity scale_* rot_*)"
         ) from e
     return params, _ply_has_staticness(path)
+
+
+def _scene_source(root: Path) -> str | None:
+    """The scene an output folder was made from (``scene.json``), if it says."""
+    try:
+        source = read_json(root / "scene.json").get("source")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return source if isinstance(source, str) else None
 
 
 def _load_thumbnails(
@@ -391,7 +410,7 @@ def load_viewer_scene(path: str | Path, config: ViewerConfig | None = None) -> V
     path = Path(path)
     notes: list[str] = []
     root, ply_path, name = _resolve_input(path)
-    params, has_staticness = _load_gaussians(ply_path)
+    params, has_staticness = _load_gaussians(ply_path, root)
     if len(params["means"]) == 0:
         raise ViewerInputError(f"{ply_path} holds no Gaussians; rerun the splatting stage")
     if not has_staticness:

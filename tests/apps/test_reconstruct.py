@@ -122,18 +122,20 @@ def test_help_explains():
 
 
 @pytest.mark.slow
-def test_each_sequence_of_a_davis_root_gets_its_own_default_folder(tmp_path):
-    rng = np.random.default_rng(0)
+def test_each_sequence_of_a_davis_root_gets_its_own_default_folder(tmp_path, monkeypatch):
+    import importlib.util
+
+    import stillsplat.pipeline
+
+    monkeypatch.syspath_prepend(str(APP.parent))  # the app imports its _bootstrap
+    spec = importlib.util.spec_from_file_location("reconstruct_app", APP)
+    app = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(app)
+    runs = []
+    monkeypatch.setattr(
+        stillsplat.pipeline, "run_pipeline", lambda scene, out, cfg, **kw: runs.append(out) or {}
+    )
+    monkeypatch.chdir(tmp_path)
     for seq in ("a", "b"):
-        folder = tmp_path / "DAVIS" / "JPEGImages" / "480p" / seq
-        folder.mkdir(parents=True)
-        for i in range(2):
-            cv2.imwrite(
-                str(folder / f"{i:05d}.jpg"), rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
-            )
-    for seq in ("a", "b"):
-        # no Annotations: --masks gt stops after the frames stage, in the sequence's own folder
-        r = run("DAVIS", "--quiet", "--masks", "gt", "--set", f"scene.sequence={seq}", cwd=tmp_path)
-        assert r.returncode == 1 and "needs ground-truth masks" in r.stderr
-        assert (tmp_path / "out" / seq / "config.yaml").is_file()
-    assert not (tmp_path / "out" / "DAVIS").exists()
+        assert app.main(["DAVIS", "--quiet", "--set", f"scene.sequence={seq}"]) == 0
+    assert runs == [Path("out") / "a", Path("out") / "b"]

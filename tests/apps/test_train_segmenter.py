@@ -44,6 +44,11 @@ def test_validate_only_rewrites_the_figures_and_keeps_the_weights(tmp_path):
     summary = tmp_path / "seg.json"
     info = json.loads(summary.read_text())
     assert info["validation_pixels"]["clips"] == 1 and "refined" in info["validation_pixels"]
+    # what trained the weights: the checkout's commit and the libraries' versions
+    trained = info["trained_with"]
+    assert trained["versions"]["torch"] == torch.__version__ and trained["versions"]["numpy"]
+    if (REPO / ".git").exists():
+        assert len(trained["commit"]) == 40 and isinstance(trained["dirty"], bool)
     first = info["validation_pixels"]
     weights = torch.load(tmp_path / "seg.pt", weights_only=True)["state_dict"]
     # stale figures are replaced by recomputed ones; the training record stays
@@ -53,7 +58,9 @@ def test_validate_only_rewrites_the_figures_and_keeps_the_weights(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     again = json.loads(summary.read_text())
     assert again["validation_pixels"] == first and again["history"] == info["history"]
+    assert again["trained_with"] == trained and again["validated_with"]["versions"]["torch"]
     payload = torch.load(tmp_path / "seg.pt", weights_only=True)
+    assert payload["info"]["trained_with"] == trained
     assert payload["info"]["validation_pixels"] == first
     assert all(torch.equal(weights[k], payload["state_dict"][k]) for k in weights)
 

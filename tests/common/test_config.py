@@ -89,3 +89,13 @@ def test_overrides_keep_the_text_of_string_fields_and_read_exponents_as_numbers(
         load_config(Outer, None, ["inner.steps=4e-4"])
     with pytest.raises(ConfigError, match="inner.lr"):
         load_config(Outer, None, ["inner.lr=fast"])
+
+
+def test_an_override_under_a_missing_section_lists_the_sections():
+    from stillsplat.pipeline import PipelineConfig
+
+    with pytest.raises(ConfigError, match="splatt is not a section; did you mean splat") as e:
+        load_config(PipelineConfig, None, ["splatt.train.iterations=3"])
+    assert "cameras, depth, scene, segmentation, splat, tracks" in str(e.value)
+    with pytest.raises(ConfigError, match="did you mean splat.train.*sections here: init, train"):
+        load_config(PipelineConfig, None, ["splat.trian.iterations=3"])

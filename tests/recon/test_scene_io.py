@@ -163,7 +163,9 @@ def test_mask_errors_wrong_count_and_size(tmp_path):
 
 def test_empty_one_frame_and_non_image_folders(tmp_path):
     (tmp_path / "empty").mkdir()
-    with pytest.raises(SceneError, match="no \\*.jpg / \\*.png frames in .*empty. It is empty"):
+    with pytest.raises(
+        SceneError, match=r"no image frames \(\*.jpg, .*\*.webp, \*.bmp\) in .*empty. It is empty"
+    ):
         load_scene(tmp_path / "empty")
     _write(tmp_path / "one", _frames(1))
     with pytest.raises(SceneError, match="only 1 frame"):
@@ -268,3 +270,25 @@ def test_colmap_model_cameras_reused(tmp_path):
     assert cams.K[0, 0, 0] == pytest.approx(25.0) and cams.K[0, 0, 2] == pytest.approx(16.0)
     assert cams.T_cam_world[1, 0, 3] == pytest.approx(0.5)
     assert load_scene(tmp_path / "s", use_colmap=False).cameras is None
+
+
+@pytest.mark.parametrize("ext", [".tif", ".webp", ".bmp"])
+def test_frames_in_other_formats_that_opencv_reads(tmp_path, ext):
+    frames = _frames(3)
+    _write(tmp_path / "f", frames, ext=ext)
+    v = load_scene(tmp_path / "f", width=0).video
+    assert v.frames.shape == (3, 48, 64, 3)
+    if ext != ".webp":  # lossy by default
+        assert np.array_equal(v.frames, frames)
+
+
+def test_masks_that_match_no_frame_are_named(tmp_path):
+    _write(tmp_path / "s/images", _frames(3))
+    (tmp_path / "s/masks").mkdir()
+    for name in ("00000.png", "00001.png", "00002.png", "frame_7.png"):
+        cv2.imwrite(str(tmp_path / "s/masks" / name), np.zeros((48, 64), np.uint8))
+    scene = load_scene(tmp_path / "s", width=0)
+    assert any("1 mask file(s)" in n and "frame_7.png" in n for n in scene.notes), scene.notes
+    # masks of frames left out by the selection belong to a frame: no note
+    scene = load_scene(tmp_path / "s", width=0, max_frames=2)
+    assert sum("match no frame" in n for n in scene.notes) == 1

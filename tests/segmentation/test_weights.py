@@ -1,4 +1,8 @@
-"""The committed classifier weights: they load, fit the budget and classify synthetic validation clips."""
+"""The committed classifier weights: they load, fit the budget, agree with their configuration
+and summary, and classify synthetic validation clips."""
+
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -6,7 +10,7 @@ import pytest
 from common.config import build_config
 from recon.synthetic import make_clip
 from segmentation.backbone import load_lite0
-from segmentation.features import WindowFeatures
+from segmentation.features import FeatureConfig, WindowFeatures
 from segmentation.masks import (
     DEFAULT_WEIGHTS,
     SegmentationConfig,
@@ -15,9 +19,11 @@ from segmentation.masks import (
     load_classifier,
 )
 from segmentation.metrics import sequence_metrics
-from segmentation.network import count_parameters
+from segmentation.network import NetworkConfig, count_parameters
 from segmentation.synthdata import SynthDataConfig, make_training_window
-from segmentation.training import _ap
+from segmentation.training import SegmenterTrainConfig, _ap
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_committed_weights_load_and_fit_the_budget():
@@ -26,6 +32,39 @@ def test_committed_weights_load_and_fit_the_budget():
     model, feat_cfg, info = load_classifier()
     assert count_parameters(model) <= 3e6
     assert "validation_pixels" in info and "train_config" in info
+
+
+def test_the_shipped_weights_configuration_and_summary_agree():
+    """segmenter.pt, segmenter.yaml (its training configuration) and segmenter.json (its
+    summary) describe the same training, and record what trained it."""
+    import json
+
+    import torch
+    import yaml
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    summary = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    config = yaml.safe_load(DEFAULT_WEIGHTS.with_suffix(".yaml").read_text())
+    from_yaml = build_config(SegmenterTrainConfig, config)
+    from_pt = build_config(SegmenterTrainConfig, payload["info"]["train_config"])
+    assert from_yaml == from_pt
+    assert build_config(NetworkConfig, payload["network"]) == from_yaml.network
+    assert build_config(FeatureConfig, payload["features"]) == from_yaml.features
+    for key in ("validation_tracks", "validation_pixels", "trained_with"):
+        assert payload["info"][key] == summary[key], key
+    assert summary["train_windows"] == from_yaml.train_clips
+    assert summary["val_windows"] == from_yaml.val_clips
+    trained = summary["trained_with"]
+    assert len(trained["commit"]) == 40
+    git = REPO / ".git"
+    if git.exists():  # a checkout: the commit is in its history
+        found = subprocess.run(["git", "cat-file", "-e", trained["commit"]], cwd=REPO)
+        assert found.returncode == 0, trained["commit"]
+    if trained["versions"] is None:  # weights older than the recording: it says so
+        assert "not recorded" in trained["source"]
+    else:
+        assert trained["dirty"] is False
+        assert all(trained["versions"][k] for k in ("python", "torch", "numpy"))
 
 
 @pytest.mark.slow
@@ -44,7 +83,9 @@ def test_committed_weights_classify_synthetic_validation_clips():
     aps, ious, shares = [], [], []
     for seed in range(val_seed, val_seed + 4):  # the first validation clips, never seen in training
         w = make_training_window(seed, data_cfg, feat_cfg, backbone)
-        wf = WindowFeatures(w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem)
+        wf = WindowFeatures(
+            w.frames, w.ref, np.arange(len(w.label)), w.xy, w.visible, w.traj, w.sem
+        )
         probs = classify_windows(model, [wf])
         aps.append(_ap(np.asarray(probs[0]), w.label.astype(bool)))
         shares.append(float(w.label.mean()))
@@ -70,7 +111,9 @@ def test_committed_weights_segment_a_synthetic_validation_clip():
 
     _, _, info = load_classifier()
     seed = int(info["train_config"]["val_seed"])
-    clip = make_clip(seed, num_frames=20, camera_motion="sideways", num_objects=1, object_size_range=(0.3, 0.5))
+    clip = make_clip(
+        seed, num_frames=20, camera_motion="sideways", num_objects=1, object_size_range=(0.3, 0.5)
+    )
     flows: dict = {}
     tracks = compute_tracks(clip.video.frames, flows=flows)
     depth = estimate_depth(clip.video.frames, clip.cameras, flows=flows)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,15 +14,15 @@ import numpy as np
 import pytest
 import yaml
 
+import stillsplat.pipeline as pipeline_module
 from common.config import load_config
 from recon.synthetic import SyntheticConfig, make_clip, write_clip
 from recon.types import Cameras
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply
-from stillsplat.pipeline import PipelineConfig, PipelineError, run_pipeline
+from stillsplat.pipeline import PipelineConfig, PipelineError, border_share, run_pipeline
 
 REPO = Path(__file__).resolve().parents[2]
-pytestmark = pytest.mark.slow  # every test runs the pipeline end to end
 
 TINY = [
     "scene.width=128",
@@ -68,9 +69,11 @@ def check_outputs(out: Path, n: int) -> None:
     assert set(metrics["stages"]) >= {"tracks", "cameras", "depth", "masks", "splat", "renders"}
 
 
-def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
+@pytest.mark.slow
+def test_pipeline_outputs_on_a_tiny_clip(tmp_path, capsys):
     scene = tiny_clip(tmp_path, num_objects=1, camera_motion="sideways")
     metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
+    assert "[masks] warning" not in capsys.readouterr().err
     check_outputs(tmp_path / "out", 6)
     # the mask metrics are those of the written masks against the scene's own
     pred = np.stack(
@@ -95,6 +98,7 @@ def test_pipeline_outputs_on_a_tiny_clip(tmp_path):
     assert np.isfinite(metrics["psnr_static_vs_input"])
 
 
+@pytest.mark.slow
 def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsys):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1)
     run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"), quiet=True)
@@ -114,6 +118,7 @@ def test_rerun_reuses_stages_and_changed_setting_reruns_training(tmp_path, capsy
     assert not list(stale.parent.glob("train-*.pt"))  # a finished training leaves no checkpoint
 
 
+@pytest.mark.slow
 def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1)
     run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"), quiet=True)
@@ -138,6 +143,7 @@ def test_a_moved_scene_reuses_every_stage(tmp_path, capsys):
     assert "[frames] running" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_loading_notes_and_a_long_clip_hint_are_printed(tmp_path, capsys, monkeypatch):
     import stillsplat.pipeline as pipeline_module
 
@@ -146,16 +152,17 @@ def test_loading_notes_and_a_long_clip_hint_are_printed(tmp_path, capsys, monkey
     monkeypatch.setattr(pipeline_module, "LONG_CLIP_FRAMES", 4)
     pipe = pipeline_module.Pipeline(scene, tmp_path / "out", tiny_cfg())
     pipe.out.mkdir()
-    assert len(pipe.stage_frames()) == 5
+    assert len(pipe.stage_frames(pipe._load_scene())) == 5
     log = capsys.readouterr().out
     assert "[frames] ignored 1 non-image file(s)" in log and "notes.txt" in log
     assert "[frames] 5 frames:" in log and "scene.stride" in log
     quiet = pipeline_module.Pipeline(scene, tmp_path / "out2", tiny_cfg(), quiet=True)
     quiet.out.mkdir()
-    quiet.stage_frames()
+    quiet.stage_frames(quiet._load_scene())
     assert capsys.readouterr().out == ""
 
 
+@pytest.mark.slow
 def test_masks_none_and_gt_need_gt(tmp_path):
     scene = tiny_clip(tmp_path, seed=2, num_objects=1)
     (scene / "masks").rename(scene / "elsewhere")
@@ -166,6 +173,7 @@ def test_masks_none_and_gt_need_gt(tmp_path):
     assert not masks.any()
 
 
+@pytest.mark.slow
 def test_static_camera_clip(tmp_path):
     scene = tiny_clip(tmp_path, seed=3, camera_motion="static", num_objects=1)
     run_pipeline(scene, tmp_path / "out", tiny_cfg(), quiet=True)
@@ -175,6 +183,7 @@ def test_static_camera_clip(tmp_path):
     assert cams.info["path"] == "rotation_only" and np.ptp(centres, axis=0).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_frame_filling_object(tmp_path):
     # a box close to the camera: more than half of every frame is the moving object
     scene = tiny_clip(
@@ -186,6 +195,7 @@ def test_frame_filling_object(tmp_path):
     check_outputs(tmp_path / "out", 6)
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes(tmp_path):
     scene = tiny_clip(tmp_path, seed=5, num_objects=1)
     out = tmp_path / "out"
@@ -216,8 +226,11 @@ def test_interrupted_run_resumes(tmp_path):
     # what a kill inside a write leaves (the kill above may or may not have hit one)
     leftover = out / "cache" / ".train-0123.pt.a1b2c3d4.tmp"
     leftover.write_bytes(b"half a checkpoint")
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    loud = [c for c in cmd if c != "--quiet"]
+    res = subprocess.run(loud, env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+    assert "[splat] resuming the interrupted training from" in res.stdout
+    assert "[splat] the training went on from step" in res.stdout
     resumed = load_ply(out / "gaussians.ply")
     assert not leftover.exists() and not list(out.rglob(".*.tmp"))
     stages = json.loads((out / "stages.json").read_text())
@@ -238,6 +251,7 @@ def test_interrupted_run_resumes(tmp_path):
         assert np.allclose(fresh[k].numpy(), resumed[k].numpy(), atol=1e-5), k
 
 
+@pytest.mark.slow
 def test_pose_refinement_with_a_frame_stride_and_no_stale_refined_poses(tmp_path):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1)
     out = tmp_path / "out"
@@ -256,6 +270,7 @@ def test_pose_refinement_with_a_frame_stride_and_no_stale_refined_poses(tmp_path
     assert render.shape[1] == 96
 
 
+@pytest.mark.slow
 def test_masks_rerun_when_the_weights_file_changes(tmp_path, capsys):
     import torch
 
@@ -275,13 +290,169 @@ def test_masks_rerun_when_the_weights_file_changes(tmp_path, capsys):
     assert "[masks] running" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_cameras_that_leave_out_the_parallax_are_reported(tmp_path, capsys):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1, camera_motion="sideways", num_frames=12)
     # a rotation-only model of a camera that moves sideways explains little of the tracked motion
     run_pipeline(scene, tmp_path / "rot", tiny_cfg("masks=gt", "cameras.paths=[rotation_only]"))
-    log = capsys.readouterr().out
+    log = capsys.readouterr().err  # a warning: on stderr
     support = Cameras.load(tmp_path / "rot" / "cameras.json").info["track_support"]
     assert support["fundamental"] - support["cameras"] > 0.2
     assert "[cameras] warning: the poses explain" in log
     metrics = json.loads((tmp_path / "rot" / "metrics.json").read_text())
     assert metrics["cameras"]["track_support"]["cameras"] == support["cameras"]
+
+
+# ---------------------------------------------------------------------------------------------
+# reliability: nothing outside OUT, errors in words, checks before writes, reuse of intact stages
+
+
+def _cli(scene, out, *sets, quiet=True):
+    cmd = [sys.executable, str(REPO / "apps" / "reconstruct.py"), str(scene), "--out", str(out)]
+    cmd += ["--config", str(REPO / "configs" / "fast.yaml")] + (["--quiet"] if quiet else [])
+    for s in [*TINY, *sets]:
+        cmd += ["--set", s]
+    return cmd
+
+
+@pytest.mark.slow
+def test_a_run_leaves_nothing_in_the_system_temp_folder(tmp_path):
+    """A kill in the cameras stage, then a run to the end: the system temp folder (TMPDIR) stays
+    empty, COLMAP's scratch folder lives in OUT/cache and goes with the next run."""
+    scene = tiny_clip(tmp_path, seed=2, num_objects=1, num_frames=8)
+    out, systmp = tmp_path / "out", tmp_path / "systmp"
+    systmp.mkdir()
+    env = dict(
+        os.environ, PYTHONPATH=str(REPO), TMPDIR=str(systmp), XDG_CACHE_HOME=str(tmp_path / "c")
+    )
+    env.pop("TORCHINDUCTOR_CACHE_DIR", None)
+    proc = subprocess.Popen(_cli(scene, out), env=env)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if list(systmp.rglob("database.db")) or list(out.rglob("database.db")):
+            break  # COLMAP is at work: the cameras stage
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before the cameras stage could be interrupted"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not list(systmp.iterdir()), list(systmp.iterdir())
+    assert list((out / "cache").glob(".sfm.*.tmp"))  # the scratch folder the kill left
+    res = subprocess.run(_cli(scene, out), env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert not list(systmp.iterdir()), list(systmp.iterdir())
+    assert not list(out.rglob(".*.tmp")) and (out / "gaussians.ply").is_file()
+
+
+def test_the_scene_and_the_options_are_checked_before_anything_is_written(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no image frames"):
+        run_pipeline(empty, tmp_path / "out1", tiny_cfg(), quiet=True)
+    assert not (tmp_path / "out1").exists()
+    scene = tiny_clip(tmp_path, seed=0, num_objects=1)
+    shutil.rmtree(scene / "masks")
+    with pytest.raises(PipelineError, match="--masks gt needs ground-truth masks"):
+        run_pipeline(scene, tmp_path / "out2", tiny_cfg("masks=gt"), quiet=True)
+    assert not (tmp_path / "out2").exists()
+
+
+def test_an_output_folder_that_cannot_be_written_is_named(tmp_path, monkeypatch):
+    scene = tiny_clip(tmp_path, seed=0, num_objects=1)
+    a_file = tmp_path / "out.txt"
+    a_file.write_text("not a folder")
+    with pytest.raises(PipelineError, match="out.txt is a file: give --out a folder"):
+        run_pipeline(scene, a_file, tiny_cfg(), quiet=True)
+    with pytest.raises(PipelineError, match="a file stands where a folder is needed"):
+        run_pipeline(scene, a_file / "sub", tiny_cfg(), quiet=True)
+
+    def refuse(*args, **kwargs):  # a read-only folder (as root, chmod would not stop the write)
+        raise PermissionError(13, "Permission denied", str(kwargs.get("dir", "?")))
+
+    monkeypatch.setattr(pipeline_module.tempfile, "mkstemp", refuse)
+    with pytest.raises(PipelineError) as e:
+        run_pipeline(scene, tmp_path / "ro", tiny_cfg(), quiet=True)
+    message = str(e.value)
+    assert "cannot write the output folder" in message and "permission denied" in message
+    assert "[Errno" not in message and "choose another --out" in message
+
+
+def test_the_command_line_says_what_is_wrong_with_the_output_folder(tmp_path):
+    scene = tiny_clip(tmp_path, seed=0, num_objects=1)
+    a_file = tmp_path / "out.txt"
+    a_file.write_text("x")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    for out in (a_file, a_file / "sub"):
+        res = subprocess.run(_cli(scene, out), env=env, capture_output=True, text=True)
+        assert res.returncode == 1 and res.stderr.startswith("error: "), res.stderr
+        assert "Traceback" not in res.stderr and "[Errno" not in res.stderr, res.stderr
+        assert str(a_file) in res.stderr
+
+
+@pytest.mark.slow
+def test_a_damaged_output_of_a_finished_stage_is_recomputed(tmp_path, capsys):
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    out = tmp_path / "out"
+    run_pipeline(scene, out, tiny_cfg("masks=gt"), quiet=True)
+    ply = out / "gaussians.ply"
+    whole = ply.read_bytes()
+    ply.write_bytes(whole[: len(whole) // 2])  # a write cut off half way (a full disk, a copy)
+    run_pipeline(scene, out, tiny_cfg("masks=gt"))
+    captured = capsys.readouterr()
+    assert "[splat] warning: the finished stage's outputs do not match" in captured.err
+    assert "gaussians.ply has" in captured.err and "[splat] running" in captured.out
+    assert "[cameras] reusing" in captured.out
+    assert ply.read_bytes() == whole  # recomputed, the same model
+    assert load_ply(ply)["means"].shape[0] > 0
+
+
+@pytest.mark.slow
+def test_a_still_camera_and_a_reused_warning_are_reported(tmp_path, capsys):
+    scene = tiny_clip(tmp_path, seed=3, camera_motion="static", num_objects=1)
+    run_pipeline(scene, tmp_path / "out", tiny_cfg("masks=gt"))
+    assert "[cameras] the camera does not move" in capsys.readouterr().out
+    # a rotation-only model of a camera that moves sideways: warned again when reused
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1, camera_motion="sideways", num_frames=12)
+    cfg = tiny_cfg("masks=gt", "cameras.paths=[rotation_only]")
+    run_pipeline(scene, tmp_path / "rot", cfg, quiet=True)
+    assert "[cameras] warning: the poses explain" in capsys.readouterr().err
+    run_pipeline(scene, tmp_path / "rot", cfg, quiet=True)  # every stage reused, quietly
+    assert "[cameras] warning: the poses explain" in capsys.readouterr().err
+
+
+def _frame_filling_rectangle_clip(folder: Path, frames: int = 10) -> Path:
+    """A photo (the moving object) over 83% of every frame, sliding 1 px a frame across another
+    (the static background, seen only around it)."""
+    from skimage import data
+
+    w, h = 160, 96
+    background = cv2.resize(data.astronaut(), (w, h))
+    photo = cv2.resize(data.coffee(), (148, 86))
+    (folder / "images").mkdir(parents=True)
+    for t in range(frames):
+        frame = background.copy()
+        frame[5:91, 2 + t : 150 + t] = photo
+        cv2.imwrite(str(folder / "images" / f"{t:05d}.png"), frame[..., ::-1])
+    return folder
+
+
+@pytest.mark.slow
+def test_a_moving_object_that_fills_the_frame_is_warned_about(tmp_path, capsys):
+    scene = _frame_filling_rectangle_clip(tmp_path / "rect")
+    sets = ["scene.width=160", "splat.width=160", "splat.train.iterations=20"]
+    run_pipeline(scene, tmp_path / "out", tiny_cfg(*sets), quiet=True)
+    err = capsys.readouterr().err
+    assert "[masks] warning: the masks cover" in err and "fills most of the frame" in err
+    # repeated when the masks are reused
+    run_pipeline(scene, tmp_path / "out", tiny_cfg(*sets), quiet=True)
+    assert "fills most of the frame" in capsys.readouterr().err
+
+
+def test_border_share_of_masks():
+    masks = np.zeros((2, 40, 100), bool)
+    masks[:, 10:30, 30:70] = True  # an object inside the frame
+    border, whole = border_share(masks)
+    assert border == 0.0 and whole == pytest.approx(0.2)
+    ring = np.ones((2, 40, 100), bool)
+    ring[:, 5:35, 5:95] = False  # what surrounds a frame-filling object
+    border, whole = border_share(ring)
+    assert border == 1.0 and whole == pytest.approx(1 - 30 * 90 / 4000)

@@ -82,3 +82,46 @@ def test_an_unreadable_record_file_reruns_everything(tmp_path):
     logs = []
     StageRunner(tmp_path, log=logs.append).run("a", "fp", [stage.path], stage)
     assert stage.runs == 2 and any("unreadable" in line for line in logs)
+
+
+def test_a_damaged_output_is_recomputed_and_named(tmp_path):
+    logs = []
+    folder = tmp_path / "frames"
+    folder.mkdir()
+
+    def stage():
+        stage.runs += 1
+        for i in range(3):
+            (folder / f"{i}.png").write_bytes(b"frame" * (i + 1))
+        return {}
+
+    stage.runs = 0
+    runner = StageRunner(tmp_path, log=logs.append, warn=logs.append)
+    runner.run("frames", "fp", [folder], stage)
+    rec = json.loads((tmp_path / "stages.json").read_text())["frames"]
+    assert rec["outputs"]["frames/1.png"][0] == 10
+    # a truncated file of a finished stage: its size no longer matches the record
+    (folder / "1.png").write_bytes(b"fra")
+    StageRunner(tmp_path, log=logs.append, warn=logs.append).run("frames", "fp", [folder], stage)
+    assert stage.runs == 2 and any("frames/1.png has 3 bytes, 10" in m for m in logs)
+    # the same size, other bytes
+    (folder / "2.png").write_bytes(b"x" * 15)
+    StageRunner(tmp_path, log=logs.append, warn=logs.append).run("frames", "fp", [folder], stage)
+    assert stage.runs == 3 and any("frames/2.png changed" in m for m in logs)
+    # a file gone from the folder, and one that the stage did not write
+    (folder / "0.png").unlink()
+    StageRunner(tmp_path, log=logs.append, warn=logs.append).run("frames", "fp", [folder], stage)
+    assert stage.runs == 4 and any("frames/0.png is missing" in m for m in logs)
+    (folder / "stray.png").write_bytes(b"?")
+    StageRunner(tmp_path, log=logs.append, warn=logs.append).run("frames", "fp", [folder], stage)
+    assert stage.runs == 5 and any("stray.png was not written" in m for m in logs)
+
+
+def test_refresh_records_a_rewritten_output(tmp_path):
+    stage = Stage(tmp_path)
+    runner = StageRunner(tmp_path, log=lambda m: None)
+    runner.run("a", "fp", [stage.path], stage)
+    stage.path.write_text("rewritten on purpose")
+    runner.refresh("a", [stage.path])
+    StageRunner(tmp_path, log=lambda m: None).run("a", "fp", [stage.path], stage)
+    assert stage.runs == 1

@@ -231,6 +231,14 @@ def test_malformed_out_names_the_file(out_copy, setup, match):
         load_viewer_scene(out_copy, QUIET)
 
 
+def test_a_damaged_model_of_an_output_folder_says_to_rerun_its_splat_stage(out_copy):
+    ply = out_copy / "gaussians.ply"
+    ply.write_bytes(ply.read_bytes()[: ply.stat().st_size // 2])  # a write cut off half way
+    with pytest.raises(ViewerInputError, match="run the reconstruction again into it") as e:
+        load_viewer_scene(out_copy, QUIET)
+    assert f"--out {out_copy}" in str(e.value) and "splat stage" in str(e.value)
+
+
 def test_empty_ply_is_an_error(tmp_path):
     save_ply(
         new_params(torch.zeros(0, 3), torch.zeros(0, 3), torch.ones(0, 3)), tmp_path / "empty.ply"
