@@ -50,6 +50,10 @@ class TrainConfig:
     seed: int = 0  # in the pipeline, added to the top-level seed (which also draws the demo scene)
     log_every: int = 50
     checkpoint_every: int = 500  # iterations between checkpoints (when a path is given)
+    # coarse to fine: [scale, until] pairs train at ``scale`` x the views' size until that share
+    # of the iterations (e.g. [[0.25, 0.3], [0.5, 0.6]]: a quarter, then half size, then full
+    # size from 60% on); an iteration at half size costs about a quarter. [] = full size only
+    resolution_schedule: list[list[float]] = field(default_factory=list)
     densify: strategy.DensifyConfig = field(default_factory=strategy.DensifyConfig)
 
 
@@ -276,6 +280,36 @@ def _save(state: _State, path: Path, step: int, spent: tuple[float, float]) -> N
         torch.save(payload, tmp)
 
 
+def scaled_views(views: TrainViews, scale: float) -> TrainViews:
+    """The views at ``scale`` x their size: images and weights averaged over the pixels they
+    cover, intrinsics scaled (pixel centres at +0.5 stay so)."""
+    if scale == 1.0:
+        return views
+    H, W = views.height, views.width
+    h, w = max(1, round(H * scale)), max(1, round(W * scale))
+    images = torch.nn.functional.interpolate(
+        views.images.permute(0, 3, 1, 2), size=(h, w), mode="area"
+    ).permute(0, 2, 3, 1)
+    weights = None
+    if views.weights is not None:
+        weights = torch.nn.functional.interpolate(views.weights[:, None], size=(h, w), mode="area")[
+            :, 0
+        ]
+    K = views.K.clone()
+    K[:, 0] *= w / W
+    K[:, 1] *= h / H
+    return TrainViews(images.contiguous(), K, views.T_cam_world, weights)
+
+
+def _level(cfg: TrainConfig, step: int) -> float:
+    """The resolution scale of iteration ``step`` (1-based) under ``cfg.resolution_schedule``."""
+    frac = (step - 1) / max(cfg.iterations, 1)
+    for scale, until in cfg.resolution_schedule:
+        if frac < until:
+            return float(scale)
+    return 1.0
+
+
 def _pose(state: _State, T0: Tensor, v: int, cfg: TrainConfig) -> Tensor:
     """[4, 4] the pose of view v, with its learned correction when pose refinement is on."""
     return se3_exp(state.pose_delta[v : v + 1])[0] @ T0[v] if cfg.pose_refine else T0[v]
@@ -371,6 +405,11 @@ def train(
         weights=None if views.weights is None else views.weights.to(dev, dt),
     )
     V = data.images.shape[0]
+    levels = {1.0: data}
+    for level_scale, _ in cfg.resolution_schedule:
+        if not 0 < level_scale <= 1:
+            raise ValueError(f"resolution_schedule: scale {level_scale} must be in (0, 1]")
+        levels.setdefault(float(level_scale), scaled_views(data, float(level_scale)))
     bg = torch.tensor(cfg.background, dtype=dt, device=dev)
     scale = scene_scale(data.T_cam_world, params["means"].detach())
     state = _fresh_state(params, cfg, scale, V)
@@ -389,11 +428,11 @@ def train(
     for step in bar:
         if cfg.random_background:
             bg = torch.rand(bg.shape[0], generator=state.bg_gen, dtype=dt).to(dev)
-        out, loss, v = _step(state, data, step, cfg, scale, bg)
+        out, loss, v = _step(state, levels[_level(cfg, step)], step, cfg, scale, bg)
         lv = float(loss)
         state.running = lv if state.running is None else 0.9 * state.running + 0.1 * lv
         if step % cfg.log_every == 0 or step == cfg.iterations:
-            point = _curve_point(state, data, out, v, step, elapsed()[0])
+            point = _curve_point(state, levels[_level(cfg, step)], out, v, step, elapsed()[0])
             state.curve.append(point)
             bar.set_postfix(
                 loss=f"{state.running:.4f}", psnr=f"{point['psnr']:.2f}", n=point["gaussians"]

@@ -12,6 +12,7 @@ from splatting.trainer import (
     TrainViews,
     render,
     render_views,
+    scaled_views,
     scene_scale,
     se3_exp,
     train,
@@ -312,3 +313,40 @@ def test_se3_exp_gradcheck_and_known_values(device):
     expected = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float64, device=device)
     assert torch.allclose(rz[:3, :3], expected, atol=1e-12)
     assert torch.autograd.gradcheck(se3_exp, (xi.clone().requires_grad_(True),))
+
+
+def test_scaled_views_keep_the_projection_and_average_the_pixels(dataset):
+    gt, Ts, Ks, imgs = dataset
+    views = TrainViews(imgs[:3], Ks[:3], Ts[:3], torch.ones(3, H, W))
+    half = scaled_views(views, 0.5)
+    assert half.images.shape == (3, H // 2, W // 2, 3) and half.weights.shape == (3, H // 2, W // 2)
+    assert torch.allclose(half.images[0, 3, 5], imgs[0, 6:8, 10:12].mean((0, 1)), atol=1e-6)
+    # a point that projects to the centre of pixel (u, v) at full size lands at the centre of
+    # the half-size pixel that covers it: (u + 0.5) / 2
+    X = torch.tensor([0.3, -0.2, 4.0])
+    full = Ks[0] @ (Ts[0][:3, :3] @ X + Ts[0][:3, 3])
+    small = half.K[0] @ (Ts[0][:3, :3] @ X + Ts[0][:3, 3])
+    assert torch.allclose(small[:2] / small[2], (full[:2] / full[2]) / 2, atol=1e-5)
+    assert scaled_views(views, 1.0) is views
+
+
+def test_a_resolution_schedule_trains_coarse_then_fine(dataset, monkeypatch):
+    import splatting.trainer as trainer
+
+    gt, Ts, Ks, imgs = dataset
+    sizes = []
+    real = trainer.render
+
+    def spy(params, T, K, width, height, **kw):
+        sizes.append((width, height))
+        return real(params, T, K, width, height, **kw)
+
+    monkeypatch.setattr(trainer, "render", spy)
+    cfg = TrainConfig(
+        iterations=10, resolution_schedule=[[0.25, 0.3], [0.5, 0.6]], densify=DensifyConfig(enabled=False), **FAST
+    )
+    res = train(perturbed(gt), TrainViews(imgs[:4], Ks[:4], Ts[:4]), cfg, progress=False)
+    assert sizes == [(16, 12)] * 3 + [(32, 24)] * 3 + [(64, 48)] * 4
+    assert res.curve[-1]["step"] == 10
+    with pytest.raises(ValueError, match="resolution_schedule"):
+        train(gt, TrainViews(imgs[:2], Ks[:2], Ts[:2]), TrainConfig(iterations=1, resolution_schedule=[[2.0, 0.5]]), progress=False)
