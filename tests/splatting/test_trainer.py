@@ -343,10 +343,18 @@ def test_a_resolution_schedule_trains_coarse_then_fine(dataset, monkeypatch):
 
     monkeypatch.setattr(trainer, "render", spy)
     cfg = TrainConfig(
-        iterations=10, resolution_schedule=[[0.25, 0.3], [0.5, 0.6]], densify=DensifyConfig(enabled=False), **FAST
+        iterations=10,
+        resolution_schedule=[[0.25, 0.3], [0.5, 0.6]],
+        densify=DensifyConfig(enabled=False),
+        **FAST,
     )
     res = train(perturbed(gt), TrainViews(imgs[:4], Ks[:4], Ts[:4]), cfg, progress=False)
     assert sizes == [(16, 12)] * 3 + [(32, 24)] * 3 + [(64, 48)] * 4
     assert res.curve[-1]["step"] == 10
     with pytest.raises(ValueError, match="resolution_schedule"):
-        train(gt, TrainViews(imgs[:2], Ks[:2], Ts[:2]), TrainConfig(iterations=1, resolution_schedule=[[2.0, 0.5]]), progress=False)
+        train(
+            gt,
+            TrainViews(imgs[:2], Ks[:2], Ts[:2]),
+            TrainConfig(iterations=1, resolution_schedule=[[2.0, 0.5]]),
+            progress=False,
+        )
