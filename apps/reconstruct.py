@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             "static_ssim_vs_truth",
             "static_psnr_vs_truth_seen",
             "psnr_static_vs_input",
+            "ssim_static_vs_input",
             "gaussians",
             "total_wall_s",
             "peak_rss_mb",

@@ -53,7 +53,7 @@ from segmentation.masks import SegmentationConfig, segment_video, weights_digest
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
 from splatting.init import InitConfig, init_from_depth, off_mask
-from splatting.losses import psnr
+from splatting.losses import psnr, ssim
 from splatting.trainer import TrainConfig, TrainViews, render_views, train
 from stillsplat.stages import StageRunner, fingerprint
 
@@ -584,23 +584,27 @@ class Pipeline:
         folder = self.out / "renders"
 
         def run() -> dict:
-            params = load_ply(self.out / "gaussians.ply")
-            refined = self.out / "cameras_refined.json"
-            cams = Cameras.load(refined) if refined.is_file() else cameras
-            W, H = self._train_size_from(cams)
-            cams = cams.scaled(W, H)
-            imgs = render_views(
-                params,
-                torch.from_numpy(cams.T_cam_world).float(),
-                torch.from_numpy(cams.K).float(),
-                W,
-                H,
-                background=torch.tensor(self.cfg.splat.train.background, dtype=torch.float32),
-            )
+            W, H = self._train_size_from(cameras)
+            imgs = self._render(cameras, W, H)
             _write_frames(folder, (imgs.numpy() * 255 + 0.5).astype(np.uint8), ".png")
             return {"renders": len(imgs), "size": [W, H]}
 
         self.runner.run("renders", fp, [folder], run)
+
+    def _render(self, cameras: Cameras, W: int, H: int) -> torch.Tensor:
+        """[N, H, W, 3] the trained model seen from every frame's camera (the refined ones when
+        the training refined them), at W x H."""
+        params = load_ply(self.out / "gaussians.ply")
+        refined = self.out / "cameras_refined.json"
+        cams = (Cameras.load(refined) if refined.is_file() else cameras).scaled(W, H)
+        return render_views(
+            params,
+            torch.from_numpy(cams.T_cam_world).float(),
+            torch.from_numpy(cams.K).float(),
+            W,
+            H,
+            background=torch.tensor(self.cfg.splat.train.background, dtype=torch.float32),
+        )
 
     def _train_size_from(self, cams: Cameras) -> tuple[int, int]:
         w = min(self.cfg.splat.width or cams.width, cams.width)
@@ -632,13 +636,17 @@ class Pipeline:
             for k in ("path", "reason", "checks", "f_over_w", "registered", "track_support")
             if k in cameras.info
         }
-        # photometric agreement with the input on static pixels (GT-static when known)
+        # photometric agreement with the input on static pixels (GT-static when known), at the
+        # training size and, when the model was trained smaller, at the video's working size
         static_src = video.gt_masks if video.gt_masks is not None else masks.final
-        static = ~(resize_stack(static_src.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
-        t_r, t_f, t_m = (torch.from_numpy(x) for x in (renders, frames, static))
-        metrics["psnr_static_vs_input"] = round(
-            float(np.nanmean([psnr(r, f, m) for r, f, m in zip(t_r, t_f, t_m)])), 3
-        )
+        metrics.update(_static_agreement(torch.from_numpy(renders), frames, static_src))
+        if W < cameras.width:
+            w, h = cameras.width, cameras.height
+            full = resize_stack(video.frames, w, h, cv2.INTER_AREA).astype(np.float32) / 255.0
+            metrics["at_working_size"] = {
+                "size": [w, h],
+                **_static_agreement(self._render(cameras, w, h), full, static_src),
+            }
         metrics["static_pixels"] = "gt" if video.gt_masks is not None else "predicted"
         if video.gt_masks is not None and self.cfg.masks == "pred":
             gt_full = video.masks_for_scoring
@@ -658,6 +666,32 @@ class Pipeline:
             }
         atomic_write_json(self.out / "metrics.json", metrics)
         return metrics
+
+
+def _static_agreement(renders: torch.Tensor, frames: np.ndarray, dynamic: np.ndarray) -> dict:
+    """Mean PSNR and SSIM of renders [N, H, W, 3] against frames [N, H, W, 3] (floats in [0, 1])
+    over the pixels where the masks ``dynamic`` [N, h, w] (any size) are False."""
+    N, H, W = frames.shape[:3]
+    static = torch.from_numpy(
+        ~(resize_stack(dynamic.astype(np.uint8), W, H, cv2.INTER_NEAREST) > 0)
+    )
+    t_f = torch.from_numpy(frames)
+    return {
+        "psnr_static_vs_input": round(
+            float(np.nanmean([psnr(r, f, m) for r, f, m in zip(renders, t_f, static)])), 3
+        ),
+        "ssim_static_vs_input": round(
+            float(
+                np.nanmean(
+                    [
+                        float(ssim(r, f, m.float())) if m.any() else np.nan
+                        for r, f, m in zip(renders, t_f, static)
+                    ]
+                )
+            ),
+            4,
+        ),
+    }
 
 
 def run_pipeline(scene: str | Path, out: str | Path, cfg: PipelineConfig, **kw) -> dict:

@@ -96,6 +96,20 @@ def test_pipeline_outputs_on_a_tiny_clip(tmp_path, capsys):
     assert "demo" not in saved and "progress" not in saved["segmentation"]
     assert saved["splat"]["train"]["iterations"] == 40
     assert np.isfinite(metrics["psnr_static_vs_input"])
+    assert 0 < metrics["ssim_static_vs_input"] <= 1
+    assert "at_working_size" not in metrics  # trained at the working size
+
+
+@pytest.mark.slow
+def test_a_model_trained_smaller_is_also_scored_at_the_working_size(tmp_path):
+    scene = tiny_clip(tmp_path, num_objects=1)
+    metrics = run_pipeline(scene, tmp_path / "out", tiny_cfg("splat.width=64"), quiet=True)
+    renders = cv2.imread(str(tmp_path / "out" / "renders" / "00000.png"))
+    assert renders.shape[:2] == (36, 64)
+    at = metrics["at_working_size"]
+    assert at["size"] == [128, 72]
+    assert np.isfinite(at["psnr_static_vs_input"]) and 0 < at["ssim_static_vs_input"] <= 1
+    assert at["psnr_static_vs_input"] != metrics["psnr_static_vs_input"]
 
 
 @pytest.mark.slow
