@@ -1,4 +1,4 @@
-# Default preset (used when no --config is given): the quality a CPU still finishes in about 20
+# Default preset (used when no --config is given): the quality a CPU still finishes in 10 to 20
 # minutes for a 40-frame clip. The working width (427 px), every frame, 3200 iterations coarse to
 # fine (a quarter of the size until 25%, half size until 62.5%, then full size), spherical
 # harmonics up to degree 3, at most 100,000 Gaussians.
