@@ -269,8 +269,8 @@ def test_interrupted_run_resumes(tmp_path):
 def test_pose_refinement_with_a_frame_stride_and_no_stale_refined_poses(tmp_path):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1)
     out = tmp_path / "out"
-    assert tiny_cfg().splat.frame_stride == 2  # the fast preset trains on every other frame
-    run_pipeline(scene, out, tiny_cfg("masks=gt", "splat.train.pose_refine=true"), quiet=True)
+    cfg = tiny_cfg("masks=gt", "splat.frame_stride=2", "splat.train.pose_refine=true")
+    run_pipeline(scene, out, cfg, quiet=True)  # trains on every other frame
     refined = Cameras.load(out / "cameras_refined.json")
     cams = Cameras.load(out / "cameras.json")
     assert len(refined) == len(cams) == 6
