@@ -1,5 +1,5 @@
 # The built-in demo (apps/reconstruct.py --demo): a synthetic 24-frame orbit around a room with two
-# moving objects (320x180, generated at the working width; see DemoConfig in stillsplat/pipeline.py),
+# moving objects (320x180, generated at the working width; see DemoConfig in stillsplat/demo.py),
 # trained at 214 px wide, sized to finish in a few minutes on 2 CPU cores. Values not listed take
 # the defaults of the config dataclasses.
 masks: pred
