@@ -59,7 +59,7 @@ class TrainConfig:
 
 @dataclass
 class TrainViews:
-    images: Tensor  # [V, H, W, 3] float in [0, 1]
+    images: Tensor  # [V, H, W, 3] float in [0, 1], or uint8 (a quarter of the memory)
     K: Tensor  # [V, 3, 3]
     T_cam_world: Tensor  # [V, 4, 4]
     weights: Tensor | None = (
@@ -72,6 +72,8 @@ class TrainViews:
             raise ValueError(
                 f"TrainViews.images must be [V, H, W, 3], got {tuple(self.images.shape)}"
             )
+        if self.images.dtype != torch.uint8 and not self.images.dtype.is_floating_point:
+            raise ValueError(f"TrainViews.images must be floats or uint8, got {self.images.dtype}")
         if self.K.shape != (v, 3, 3) or self.T_cam_world.shape != (v, 4, 4):
             raise ValueError(
                 f"TrainViews: K {tuple(self.K.shape)} / "
@@ -82,6 +84,11 @@ class TrainViews:
                 f"TrainViews.weights {tuple(self.weights.shape)} "
                 f"must be [V, H, W] = {tuple(self.images.shape[:3])}"
             )
+
+    def image(self, v: int) -> Tensor:
+        """[H, W, 3] view v as floats in [0, 1] (in K's dtype when stored as uint8)."""
+        x = self.images[v]
+        return x.to(self.K.dtype) / 255.0 if x.dtype == torch.uint8 else x
 
     @property
     def height(self) -> int:
@@ -287,8 +294,11 @@ def scaled_views(views: TrainViews, scale: float) -> TrainViews:
         return views
     H, W = views.height, views.width
     h, w = max(1, round(H * scale)), max(1, round(W * scale))
+    src = views.images
+    if src.dtype == torch.uint8:
+        src = src.to(views.K.dtype) / 255.0
     images = torch.nn.functional.interpolate(
-        views.images.permute(0, 3, 1, 2), size=(h, w), mode="area"
+        src.permute(0, 3, 1, 2), size=(h, w), mode="area"
     ).permute(0, 2, 3, 1)
     weights = None
     if views.weights is not None:
@@ -341,7 +351,7 @@ def _step(
     out = render(state.params, T, data.K[v], W, H, sh_degree=degree, background=background)
     out.means2d.retain_grad()
     weight = None if data.weights is None else data.weights[v]
-    loss = photometric_loss(out.color, data.images[v], weight, cfg.ssim_lambda)
+    loss = photometric_loss(out.color, data.image(v), weight, cfg.ssim_lambda)
     loss.backward()
     if out.means2d.grad is not None:
         strategy.accumulate(state.densify, out.means2d.grad, out.radii, W, H)
@@ -369,7 +379,7 @@ def _curve_point(
     (on its weighted pixels), model size."""
     with torch.no_grad():
         mask = None if data.weights is None else data.weights[v] > 0.5
-        p = psnr(out.color.detach().clamp(0, 1), data.images[v], mask)
+        p = psnr(out.color.detach().clamp(0, 1), data.image(v), mask)
     return {
         "step": step,
         "loss": round(state.running, 6),
@@ -399,7 +409,9 @@ def train(
     check_params(params)
     dev, dt = params["means"].device, params["means"].dtype
     data = TrainViews(
-        images=views.images.to(dev, dt),
+        images=views.images.to(dev)
+        if views.images.dtype == torch.uint8
+        else views.images.to(dev, dt),
         K=views.K.to(dev, dt),
         T_cam_world=views.T_cam_world.to(dev, dt),
         weights=None if views.weights is None else views.weights.to(dev, dt),

@@ -526,7 +526,7 @@ class Pipeline:
             )
             ids = list(range(0, len(video), max(1, sc.frame_stride)))
             views = TrainViews(
-                images=torch.from_numpy(frames[ids]).float() / 255.0,
+                images=torch.from_numpy(frames[ids]),  # uint8: made floats view by view
                 K=torch.from_numpy(cams.K[ids]).float(),
                 T_cam_world=torch.from_numpy(cams.T_cam_world[ids]).float(),
                 weights=torch.from_numpy(static[ids]),

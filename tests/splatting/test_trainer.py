@@ -358,3 +358,18 @@ def test_a_resolution_schedule_trains_coarse_then_fine(dataset, monkeypatch):
             TrainConfig(iterations=1, resolution_schedule=[[2.0, 0.5]]),
             progress=False,
         )
+
+
+def test_views_stored_as_uint8_train_as_their_floats(dataset):
+    gt, Ts, Ks, imgs = dataset
+    u8 = (imgs[:4] * 255).round().to(torch.uint8)
+    cfg = TrainConfig(
+        iterations=6, resolution_schedule=[[0.5, 0.5]], densify=DensifyConfig(enabled=False), **FAST
+    )
+    a = train(perturbed(gt), TrainViews(u8, Ks[:4], Ts[:4]), cfg, progress=False)
+    b = train(perturbed(gt), TrainViews(u8.float() / 255.0, Ks[:4], Ts[:4]), cfg, progress=False)
+    for k in a.params:
+        assert torch.equal(a.params[k], b.params[k]), k
+    assert a.curve == [{**p, "wall_s": a.curve[i]["wall_s"]} for i, p in enumerate(b.curve)]
+    with pytest.raises(ValueError, match="floats or uint8"):
+        TrainViews(u8.to(torch.int32), Ks[:4], Ts[:4])
