@@ -57,6 +57,11 @@ class TrainConfig:
     densify: strategy.DensifyConfig = field(default_factory=strategy.DensifyConfig)
 
 
+def _unit_float(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """Images as floats in [0, 1]: uint8 ones divided by 255 in ``dtype``, floats as they are."""
+    return x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x
+
+
 @dataclass
 class TrainViews:
     images: Tensor  # [V, H, W, 3] float in [0, 1], or uint8 (a quarter of the memory)
@@ -87,8 +92,7 @@ class TrainViews:
 
     def image(self, v: int) -> Tensor:
         """[H, W, 3] view v as floats in [0, 1] (in K's dtype when stored as uint8)."""
-        x = self.images[v]
-        return x.to(self.K.dtype) / 255.0 if x.dtype == torch.uint8 else x
+        return _unit_float(self.images[v], self.K.dtype)
 
     @property
     def height(self) -> int:
@@ -294,9 +298,7 @@ def scaled_views(views: TrainViews, scale: float) -> TrainViews:
         return views
     H, W = views.height, views.width
     h, w = max(1, round(H * scale)), max(1, round(W * scale))
-    src = views.images
-    if src.dtype == torch.uint8:
-        src = src.to(views.K.dtype) / 255.0
+    src = _unit_float(views.images, views.K.dtype)
     images = torch.nn.functional.interpolate(
         src.permute(0, 3, 1, 2), size=(h, w), mode="area"
     ).permute(0, 2, 3, 1)
@@ -440,11 +442,12 @@ def train(
     for step in bar:
         if cfg.random_background:
             bg = torch.rand(bg.shape[0], generator=state.bg_gen, dtype=dt).to(dev)
-        out, loss, v = _step(state, levels[_level(cfg, step)], step, cfg, scale, bg)
+        level = levels[_level(cfg, step)]
+        out, loss, v = _step(state, level, step, cfg, scale, bg)
         lv = float(loss)
         state.running = lv if state.running is None else 0.9 * state.running + 0.1 * lv
         if step % cfg.log_every == 0 or step == cfg.iterations:
-            point = _curve_point(state, levels[_level(cfg, step)], out, v, step, elapsed()[0])
+            point = _curve_point(state, level, out, v, step, elapsed()[0])
             state.curve.append(point)
             bar.set_postfix(
                 loss=f"{state.running:.4f}", psnr=f"{point['psnr']:.2f}", n=point["gaussians"]
