@@ -18,6 +18,7 @@ and overlay images ``DIR/overlays/<seq>_<frame>.jpg``.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ import numpy as np
 from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 from common.config import add_config_arguments, load_config, save_config
 from segmentation.baseline import BaselineConfig, baseline_masks
+from segmentation.head import fold_head
 from segmentation.masks import SegmentationConfig, segment_video
 from segmentation.metrics import METRICS, mean_metrics, sequence_metrics
 
@@ -55,6 +57,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--geometry",
         default=None,
         help="folder caching tracks/cameras/depth per sequence (default OUT/geometry)",
+    )
+    p.add_argument(
+        "--head-folds",
+        default=None,
+        metavar="DIR",
+        help="each sequence's masks from the mask head DIR/NAME.pt (written by "
+        "`apps/train_mask_head.py --leave-one-out`: a head that never saw the sequence)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_config_arguments(p)
@@ -220,6 +229,9 @@ def run(args: argparse.Namespace) -> None:
     missing = [s for s in names if not (seq_dir / s).is_dir()]
     if missing:
         raise SystemExit(f"sequences {missing} are not in {seq_dir}")
+    if args.head_folds:  # every sequence's head exists before any work starts
+        for name in names:
+            fold_head(args.head_folds, name)
     cfg = load_config(MaskBenchmarkConfig, args.config, args.overrides)
     progress = not args.quiet
     out = Path(args.out)
@@ -245,9 +257,13 @@ def run(args: argparse.Namespace) -> None:
             )
         H0, W0 = gt.shape[1:]
         tracks, cameras, depth, geo_times = _geometry(video, geo_root / name, progress)
+        seg_cfg = cfg.segmentation
+        if args.head_folds:
+            seg_cfg = copy.deepcopy(seg_cfg)
+            seg_cfg.head.weights = str(fold_head(Path(args.head_folds), name))
         t0 = time.process_time()
         masks = segment_video(
-            video, tracks, cameras, depth, cfg.segmentation, model=model, backbone=backbone
+            video, tracks, cameras, depth, seg_cfg, model=model, backbone=backbone
         )
         masks_cpu = time.process_time() - t0
         t0 = time.process_time()

@@ -31,6 +31,14 @@ from recon.tracks import pixels_at_tracks
 from recon.types import Cameras, Depth, Masks, Tracks, Video
 from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
 from segmentation.features import FeatureConfig, WindowFeatures, video_features
+from segmentation.head import (
+    HeadConfig,
+    MaskHead,
+    head_weights_path,
+    load_head,
+    predict_masks,
+    supported_regions,
+)
 from segmentation.network import NetworkConfig, TrajectoryClassifier
 from segmentation.refine import RefineConfig, build_segmenter, lab_image, refine_masks
 
@@ -56,6 +64,7 @@ class SegmentationConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
 
 
 def save_classifier(
@@ -302,7 +311,16 @@ def coarse_masks(
     )
 
 
-def segment_video(
+@dataclass
+class CoarseEvidence:
+    """What the masks stage computes before any refinement, at the working resolution."""
+
+    frames: np.ndarray  # [N, H, W, 3] uint8
+    sem: np.ndarray  # [N, C, h, w] float32 semantic maps (stride ``features.sem_stride``)
+    coarse: np.ndarray  # [N, H, W] float32 splatted track probabilities
+
+
+def coarse_evidence(
     video: Video,
     tracks: Tracks,
     cameras: Cameras,
@@ -312,9 +330,10 @@ def segment_video(
     model: TrajectoryClassifier | None = None,
     backbone: torch.nn.Module | None = None,
     progress: bool = False,
-) -> Masks:
-    """Coarse and refined dynamic masks at the resolution of the cameras (the working
-    resolution)."""
+) -> CoarseEvidence:
+    """Frames at the resolution of the cameras, their semantic maps and the coarse probability
+    maps of the classified tracks (shared by :func:`segment_video` and the mask head's
+    training)."""
     cfg = cfg or SegmentationConfig()
     n = len(video)
     if tracks.xy.shape[0] != n or len(cameras) != n:
@@ -342,8 +361,59 @@ def segment_video(
     )
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=progress)
-    coarse = coarse_masks(windows, probs, frames, cfg)
-    seeds = coarse > cfg.threshold
+    return CoarseEvidence(frames, sem, coarse_masks(windows, probs, frames, cfg))
+
+
+def segment_video(
+    video: Video,
+    tracks: Tracks,
+    cameras: Cameras,
+    depth: Depth | None,
+    cfg: SegmentationConfig | None = None,
+    *,
+    model: TrajectoryClassifier | None = None,
+    backbone: torch.nn.Module | None = None,
+    head: MaskHead | None = None,
+    progress: bool = False,
+) -> Masks:
+    """Coarse and final dynamic masks at the resolution of the cameras (the working resolution).
+
+    The final masks are the mask head's (``segmentation.head``) when its weights exist (or
+    ``head`` is given), else Algorithm 1 on the coarse masks."""
+    cfg = cfg or SegmentationConfig()
+    ev = coarse_evidence(
+        video, tracks, cameras, depth, cfg, model=model, backbone=backbone, progress=progress
+    )
+    final = final_masks(ev, cfg, head=head, progress=progress)
+    return Masks(coarse=ev.coarse, final=final)
+
+
+def final_masks(
+    ev: CoarseEvidence,
+    cfg: SegmentationConfig,
+    *,
+    head: MaskHead | None = None,
+    progress: bool = False,
+) -> np.ndarray:
+    """[N, H, W] bool dynamic masks from the coarse evidence: the mask head's probability above
+    its threshold, less the regions that the coarse mask does not support (``head.min_support``),
+    then Algorithm 1 on it with ``head.then_refine``; or Algorithm 1 on the coarse masks when the
+    head is off or has no weights."""
+    if head is None and cfg.head.enabled:
+        path = head_weights_path(cfg.head)
+        if path.is_file() or cfg.head.weights is not None:  # a named file must exist
+            device = torch.device(cfg.device) if cfg.device else None
+            head, _ = load_head(path, device)
     segmenter = build_segmenter(cfg.refine)
-    final = refine_masks(frames, seeds, segmenter, cfg.refine, features=sem, progress=progress)
-    return Masks(coarse=coarse, final=final)
+    if head is not None:
+        seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse) > cfg.head.threshold
+        if cfg.head.min_support is not None:
+            evidence = ev.coarse > cfg.threshold
+            seeds = np.stack(
+                [supported_regions(m, c, cfg.head.min_support) for m, c in zip(seeds, evidence)]
+            )
+        if not cfg.head.then_refine:
+            return seeds
+    else:
+        seeds = ev.coarse > cfg.threshold
+    return refine_masks(ev.frames, seeds, segmenter, cfg.refine, features=ev.sem, progress=progress)

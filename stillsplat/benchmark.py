@@ -400,6 +400,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1,
         help="local backend: sequences run in this many processes at once (default 1)",
     )
+    p.add_argument(
+        "--head-folds",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="each sequence's masks from the mask head DIR/NAME.pt (written by "
+        "`apps/train_mask_head.py --leave-one-out`: a head that never saw the sequence)",
+    )
     p.add_argument("--verbose", action="store_true", help="show the pipeline's progress")
 
 
@@ -447,6 +455,13 @@ def run(args: argparse.Namespace) -> None:
             f"sequences {missing or names} not found under {seq_dir} (have {available})"
         )
     specs = [SceneSpec(n, str(root), [f"scene.sequence={n}"]) for n in names]
+    if args.head_folds is not None:
+        from segmentation.head import fold_head
+
+        for spec in specs:
+            spec.overrides.append(
+                f"segmentation.head.weights={fold_head(args.head_folds, spec.name).resolve()}"
+            )
     results = run_benchmark(
         specs,
         args.out,

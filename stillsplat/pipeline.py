@@ -49,6 +49,7 @@ from recon.scene_io import Scene, SceneConfig, load_scene
 from recon.sfm import CameraConfig, estimate_cameras
 from recon.tracks import TrackConfig, compute_tracks
 from recon.types import Cameras, Depth, Masks, SparsePoints, Tracks, Video
+from segmentation.head import head_weights_path
 from segmentation.masks import SegmentationConfig, segment_video, weights_digest
 from segmentation.metrics import sequence_metrics
 from splatting.gaussians import load_ply, save_ply
@@ -431,7 +432,11 @@ class Pipeline:
         seg_cfg = to_dict(self.cfg.segmentation) if mode == "pred" else None
         # the weights' content, not only their path: retrained weights replace the shipped file
         weights = weights_digest(self.cfg.segmentation.weights) if mode == "pred" else None
-        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg, weights)
+        head = self.cfg.segmentation.head
+        head_weights = (
+            weights_digest(head_weights_path(head)) if mode == "pred" and head.enabled else None
+        )
+        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg, weights, head_weights)
         self.fp["masks"] = fp
         n, H, W = len(video), video.height, video.width
         files = [self.out / "masks", self.out / "masks_coarse", self.out / "masks.npz"]

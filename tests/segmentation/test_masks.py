@@ -5,9 +5,11 @@ import torch
 
 from recon.types import Tracks, Video
 from segmentation.features import FeatureConfig, WindowFeatures, video_features
+from segmentation.head import HeadConfig, HeadNetConfig, MaskHead, predict_masks
 from segmentation.masks import (
     SegmentationConfig,
     classify_windows,
+    coarse_evidence,
     coarse_probabilities,
     load_classifier,
     save_classifier,
@@ -149,13 +151,21 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     video = Video(frames, [f"{i}" for i in range(8)])
     torch.manual_seed(0)
     model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
-    cfg = SegmentationConfig(features=FeatureConfig(window=8))
+    cfg = SegmentationConfig(features=FeatureConfig(window=8), head=HeadConfig(enabled=False))
     masks = segment_video(video, tracks, cams, depth, cfg, model=model)
     assert masks.coarse.shape == (8, cams.height, cams.width) and masks.coarse.dtype == np.float32
     assert masks.final.shape == masks.coarse.shape and masks.final.dtype == bool
     assert np.all(
         masks.final[masks.coarse > cfg.threshold]
     )  # refinement only adds to the coarse mask
+    # with a mask head the final masks are its probabilities above its threshold
+    head = MaskHead(HeadNetConfig(dim=8, fine=4, dilations=(1,))).eval()
+    cfg.head.enabled, cfg.head.min_support = True, None
+    with_head = segment_video(video, tracks, cams, depth, cfg, model=model, head=head)
+    np.testing.assert_array_equal(with_head.coarse, masks.coarse)
+    sem = coarse_evidence(video, tracks, cams, depth, cfg, model=model).sem
+    expected = predict_masks(head, frames, sem, masks.coarse) > cfg.head.threshold
+    np.testing.assert_array_equal(with_head.final, expected)
     with pytest.raises(ValueError, match="frames"):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 
