@@ -33,6 +33,7 @@ import torch
 
 from common.atomic import atomic_write_json, atomic_write_text
 from common.config import add_config_arguments, load_config, save_config, to_dict
+from segmentation.benchmark import davis_sequences
 from segmentation.head import save_head
 from segmentation.head_training import (
     HeadTrainConfig,
@@ -42,21 +43,6 @@ from segmentation.head_training import (
     video_samples,
 )
 from segmentation.metrics import METRICS
-
-
-def _names(root: Path, sequences: str) -> list[str]:
-    seq_dir = root / "JPEGImages" / "480p"
-    if not seq_dir.is_dir():
-        raise SystemExit(
-            f"{seq_dir} does not exist; --davis-root must hold JPEGImages/480p/<sequence>/"
-        )
-    names = [s for s in sequences.split(",") if s] or sorted(
-        p.name for p in seq_dir.iterdir() if p.is_dir()
-    )
-    missing = [s for s in names if not (seq_dir / s).is_dir()]
-    if missing:
-        raise SystemExit(f"sequences {missing} are not in {seq_dir}")
-    return names
 
 
 def write_report(path: Path, results: dict) -> None:
@@ -109,9 +95,8 @@ def main() -> None:
     videos = {}
     if args.davis_root:
         root = Path(args.davis_root)
-        videos = video_samples(
-            root, _names(root, args.sequences), cfg, geometry=args.geometry, progress=progress
-        )
+        names = davis_sequences(root, args.sequences)
+        videos = video_samples(root, names, cfg, geometry=args.geometry, progress=progress)
     if args.leave_one_out:
         if len(videos) < 2:
             raise SystemExit("--leave-one-out needs --davis-root with at least two videos")

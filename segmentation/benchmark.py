@@ -212,23 +212,30 @@ def write_mask_report(path: Path, results: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------- run
 
 
+def davis_sequences(root: Path, sequences: str = "") -> list[str]:
+    """The comma-separated ``sequences`` of a DAVIS root (all of them when empty); exits with a
+    message when the root or a sequence is missing."""
+    seq_dir = Path(root) / "JPEGImages" / "480p"
+    if not seq_dir.is_dir():
+        raise SystemExit(
+            f"{seq_dir} does not exist; --davis-root must hold JPEGImages/480p/<sequence>/"
+        )
+    names = [s for s in sequences.split(",") if s] or sorted(
+        p.name for p in seq_dir.iterdir() if p.is_dir()
+    )
+    missing = [s for s in names if not (seq_dir / s).is_dir()]
+    if missing:
+        raise SystemExit(f"sequences {missing} are not in {seq_dir}")
+    return names
+
+
 def run(args: argparse.Namespace) -> None:
     from recon.scene_io import load_scene
 
     if not args.davis_root:
         raise SystemExit("masks benchmark: pass --davis-root ROOT or set DAVIS_ROOT")
     root = Path(args.davis_root)
-    seq_dir = root / "JPEGImages" / "480p"
-    if not seq_dir.is_dir():
-        raise SystemExit(
-            f"{seq_dir} does not exist; --davis-root must hold JPEGImages/480p/<sequence>/"
-        )
-    names = [s for s in args.sequences.split(",") if s] or sorted(
-        p.name for p in seq_dir.iterdir() if p.is_dir()
-    )
-    missing = [s for s in names if not (seq_dir / s).is_dir()]
-    if missing:
-        raise SystemExit(f"sequences {missing} are not in {seq_dir}")
+    names = davis_sequences(root, args.sequences)
     if args.head_folds:  # every sequence's head exists before any work starts
         for name in names:
             fold_head(args.head_folds, name)

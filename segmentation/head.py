@@ -49,7 +49,7 @@ class HeadConfig:
     weights: str | None = None  # None = segmentation/weights/mask_head.pt
     threshold: float = 0.5  # pixels whose head probability is above this are dynamic
     # also run Algorithm 1 on the head's mask (grow it to the regions it overlaps)
-    then_refine: bool = False
+    then_refine: bool = True
     # motion support: a connected region of the head's mask is kept only when at least this share
     # of it lies in the coarse mask (coarse probability above α); None keeps every region. Guards
     # against a salient object that nothing says is moving.
