@@ -54,9 +54,6 @@ class HeadConfig:
     # of it lies in the coarse mask (coarse probability above α); None keeps every region. Guards
     # against a salient object that nothing says is moving.
     min_support: float | None = 0.0
-    # the head sees frames at this width (the width it was trained at), resized when the working
-    # width differs, so that objects and textures have the sizes it learnt; None = as they are
-    width: int | None = 427
 
 
 class MaskHead(nn.Module):

@@ -384,7 +384,7 @@ def segment_video(
     ev = coarse_evidence(
         video, tracks, cameras, depth, cfg, model=model, backbone=backbone, progress=progress
     )
-    final = final_masks(ev, cfg, head=head, backbone=backbone, progress=progress)
+    final = final_masks(ev, cfg, head=head, progress=progress)
     return Masks(coarse=ev.coarse, final=final)
 
 
@@ -393,7 +393,6 @@ def final_masks(
     cfg: SegmentationConfig,
     *,
     head: MaskHead | None = None,
-    backbone: torch.nn.Module | None = None,
     progress: bool = False,
 ) -> np.ndarray:
     """[N, H, W] bool dynamic masks from the coarse evidence: the mask head's probability above
@@ -407,7 +406,7 @@ def final_masks(
             head, _ = load_head(path, device)
     segmenter = build_segmenter(cfg.refine)
     if head is not None:
-        seeds = _head_masks(head, ev, cfg, backbone) > cfg.head.threshold
+        seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse) > cfg.head.threshold
         if cfg.head.min_support is not None:
             evidence = ev.coarse > cfg.threshold
             seeds = np.stack(
@@ -418,25 +417,3 @@ def final_masks(
     else:
         seeds = ev.coarse > cfg.threshold
     return refine_masks(ev.frames, seeds, segmenter, cfg.refine, features=ev.sem, progress=progress)
-
-
-def _head_masks(
-    head: MaskHead, ev: CoarseEvidence, cfg: SegmentationConfig, backbone: torch.nn.Module | None
-) -> np.ndarray:
-    """The head's probabilities [N, H, W], computed at ``cfg.head.width`` when the frames have
-    another width (frames and coarse maps resized, semantic maps computed anew there)."""
-    n, H, W = ev.coarse.shape
-    width = cfg.head.width
-    if not width or width == W:
-        return predict_masks(head, ev.frames, ev.sem, ev.coarse)
-    size = (int(width), max(1, round(H * width / W)))
-    frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_LINEAR) for f in ev.frames])
-    coarse = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_LINEAR) for c in ev.coarse])
-    device = next(head.parameters()).device
-    if backbone is None:
-        backbone = build_backbone(cfg.backbone).to(device)
-    h, w = ev.sem.shape[2:]  # the stride the semantic maps were made at
-    stride = next((k for k in range(1, 65) if -(-H // k) == h and -(-W // k) == w), 8)
-    sem = semantic_maps(backbone, torch.from_numpy(frames).to(device), stride=stride).cpu().numpy()
-    prob = predict_masks(head, frames, sem, coarse)
-    return np.stack([cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR) for p in prob])

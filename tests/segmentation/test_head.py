@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 import torch
 
-from segmentation.backbone import semantic_maps
 from segmentation.head import (
     DEFAULT_HEAD_WEIGHTS,
     HeadConfig,
@@ -76,7 +74,7 @@ def test_final_masks_use_the_head_or_algorithm_1(tmp_path):
     ev = CoarseEvidence(frames, sem, coarse)
     torch.manual_seed(0)
     head = MaskHead(SMALL).eval()
-    cfg = SegmentationConfig(head=HeadConfig(threshold=0.5, min_support=None, width=None))
+    cfg = SegmentationConfig(head=HeadConfig(threshold=0.5, min_support=None))
     prob = predict_masks(head, frames, sem, coarse)
     np.testing.assert_array_equal(final_masks(ev, cfg, head=head), prob > 0.5)
     # regions that the coarse mask does not support are dropped
@@ -93,9 +91,7 @@ def test_final_masks_use_the_head_or_algorithm_1(tmp_path):
     cfg = SegmentationConfig(head=HeadConfig(enabled=False))
     assert np.all(final_masks(ev, cfg)[coarse > cfg.threshold])
     # a weights file that is named must exist
-    cfg = SegmentationConfig(
-        head=HeadConfig(weights=str(tmp_path / "none.pt"), min_support=None, width=None)
-    )
+    cfg = SegmentationConfig(head=HeadConfig(weights=str(tmp_path / "none.pt"), min_support=None))
     with pytest.raises(FileNotFoundError, match="none.pt"):
         final_masks(ev, cfg)
     save_head(tmp_path / "h.pt", head, {})
@@ -119,40 +115,6 @@ def test_supported_regions_keep_what_the_motion_evidence_touches():
     np.testing.assert_array_equal(supported_regions(mask, coarse, 0.1), only_first)  # 4/36 > 0.1
     assert not supported_regions(mask, coarse, 0.2).any()
     assert not supported_regions(np.zeros_like(mask), coarse, 0.0).any()
-
-
-class _PoolBackbone(torch.nn.Module):
-    """Six channels at stride 8: the frame's colours twice, average-pooled."""
-
-    def forward(self, x):
-        return [torch.nn.functional.avg_pool2d(x.repeat(1, 2, 1, 1), 8, ceil_mode=True)]
-
-
-def test_the_head_sees_frames_at_its_width():
-    frames, sem, coarse = _inputs(h=40, w=56)
-    torch.manual_seed(0)
-    head = MaskHead(SMALL).eval()
-    backbone = _PoolBackbone()
-    sem = semantic_maps(backbone, torch.from_numpy(frames), stride=8).numpy()
-    ev = CoarseEvidence(frames, sem, coarse)
-    cfg = SegmentationConfig(
-        head=HeadConfig(threshold=0.5, min_support=None, then_refine=False, width=112)
-    )
-    got = final_masks(ev, cfg, head=head, backbone=backbone)
-    assert got.shape == coarse.shape
-    # the same as the head run on the frames at twice their size, its answer brought back
-    big = np.stack([cv2.resize(f, (112, 80), interpolation=cv2.INTER_LINEAR) for f in frames])
-    big_coarse = np.stack([cv2.resize(c, (112, 80)) for c in coarse])
-    big_sem = semantic_maps(backbone, torch.from_numpy(big), stride=8).numpy()
-    prob = predict_masks(head, big, big_sem, big_coarse)
-    back = np.stack([cv2.resize(p, (56, 40), interpolation=cv2.INTER_LINEAR) for p in prob])
-    np.testing.assert_array_equal(got, back > 0.5)
-    # at its own width nothing is resized
-    cfg.head.width = 56
-    np.testing.assert_array_equal(
-        final_masks(ev, cfg, head=head, backbone=backbone),
-        predict_masks(head, frames, sem, coarse) > 0.5,
-    )
 
 
 def test_head_loss_is_lowest_for_the_truth():
