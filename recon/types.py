@@ -193,3 +193,6 @@ class Depth:
 class Masks:
     coarse: np.ndarray  # [N, H, W] float32 probabilities of being dynamic
     final: np.ndarray  # [N, H, W] bool, True = dynamic
+    # [N, H, W] bool what moves against the cameras (Algorithm 1 on the coarse masks) when the
+    # final masks are the mask head's, which leave out what is not an object; None = ``final``
+    motion: np.ndarray | None = None

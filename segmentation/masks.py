@@ -385,7 +385,13 @@ def segment_video(
         video, tracks, cameras, depth, cfg, model=model, backbone=backbone, progress=progress
     )
     final = final_masks(ev, cfg, head=head, progress=progress)
-    return Masks(coarse=ev.coarse, final=final)
+    motion = None
+    if head is not None or (cfg.head.enabled and head_weights_path(cfg.head).is_file()):
+        # what moves against the cameras, for the checks that look at it (the pipeline's
+        # frame-filling-object warning): the head keeps only what looks like an object
+        plain = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, enabled=False))
+        motion = final_masks(ev, plain)
+    return Masks(coarse=ev.coarse, final=final, motion=motion)
 
 
 def final_masks(

@@ -458,18 +458,24 @@ class Pipeline:
             atomic_save_npz(
                 self.out / "masks.npz", coarse=m.coarse.astype(np.float16), final=m.final
             )
-            return {"mode": mode, "dynamic_frac": float(m.final.mean())}
+            moving = m.motion if m.motion is not None else m.final
+            return {
+                "mode": mode,
+                "dynamic_frac": float(m.final.mean()),
+                "moving_border_share": list(border_share(moving)),
+            }
 
-        self.runner.run("masks", fp, files, run)
+        rec = self.runner.run("masks", fp, files, run)
         with np.load(self.out / "masks.npz") as d:
             masks = Masks(coarse=d["coarse"].astype(np.float32), final=d["final"])
         if mode == "pred":
-            self._mask_notes(masks.final)
+            shares = rec.get("info", {}).get("moving_border_share")
+            self._mask_notes(*(shares if shares else border_share(masks.final)))
         return masks
 
-    def _mask_notes(self, final: np.ndarray) -> None:
-        """A warning when the masks surround the frame (computed or reused masks alike)."""
-        border, whole = border_share(final)
+    def _mask_notes(self, border: float, whole: float) -> None:
+        """A warning when what moves against the cameras surrounds the frame (computed or reused
+        masks alike): ``border`` and ``whole`` are its shares of the image border and image."""
         if border >= BORDER_MASK_SHARE and border >= 2 * whole:
             self._warn(
                 f"[masks] warning: the masks cover {border:.0%} of the image border but "

@@ -166,6 +166,9 @@ def test_segment_video_end_to_end_with_a_small_model(scene):
     sem = coarse_evidence(video, tracks, cams, depth, cfg, model=model).sem
     expected = predict_masks(head, frames, sem, masks.coarse) > cfg.head.threshold
     np.testing.assert_array_equal(with_head.final, expected)
+    # what moves against the cameras is kept beside them: Algorithm 1 on the coarse masks
+    assert masks.motion is None
+    np.testing.assert_array_equal(with_head.motion, masks.final)
     with pytest.raises(ValueError, match="frames"):
         segment_video(Video(frames[:3], ["a", "b", "c"]), tracks, cams, depth, cfg, model=model)
 

@@ -452,14 +452,9 @@ def _frame_filling_rectangle_clip(folder: Path, frames: int = 10) -> Path:
 @pytest.mark.slow
 def test_a_moving_object_that_fills_the_frame_is_warned_about(tmp_path, capsys):
     scene = _frame_filling_rectangle_clip(tmp_path / "rect")
-    # the masks of Algorithm 1 on the coarse map: the mask head drops the thin ring of background
-    # around the photo (it is not an object), and the warning looks at the final masks
-    sets = [
-        "scene.width=160",
-        "splat.width=160",
-        "splat.train.iterations=20",
-        "segmentation.head.enabled=false",
-    ]
+    # the mask head drops the thin ring of background around the photo from the final masks (it
+    # is not an object); the warning looks at what moves against the cameras
+    sets = ["scene.width=160", "splat.width=160", "splat.train.iterations=20"]
     run_pipeline(scene, tmp_path / "out", tiny_cfg(*sets), quiet=True)
     err = capsys.readouterr().err
     assert "[masks] warning: the masks cover" in err and "fills most of the frame" in err
