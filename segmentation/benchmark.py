@@ -31,7 +31,7 @@ import numpy as np
 from common.atomic import atomic_save_npz, atomic_write_image, atomic_write_json, atomic_write_text
 from common.config import add_config_arguments, load_config, save_config
 from segmentation.baseline import BaselineConfig, baseline_masks
-from segmentation.head import fold_head
+from segmentation.head import add_head_folds_argument, fold_head
 from segmentation.masks import SegmentationConfig, segment_video
 from segmentation.metrics import METRICS, mean_metrics, sequence_metrics
 
@@ -58,13 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="folder caching tracks/cameras/depth per sequence (default OUT/geometry)",
     )
-    p.add_argument(
-        "--head-folds",
-        default=None,
-        metavar="DIR",
-        help="each sequence's masks from the mask head DIR/NAME.pt (written by "
-        "`apps/train_mask_head.py --leave-one-out`: a head that never saw the sequence)",
-    )
+    add_head_folds_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_config_arguments(p)
 
@@ -236,9 +230,8 @@ def run(args: argparse.Namespace) -> None:
         raise SystemExit("masks benchmark: pass --davis-root ROOT or set DAVIS_ROOT")
     root = Path(args.davis_root)
     names = davis_sequences(root, args.sequences)
-    if args.head_folds:  # every sequence's head exists before any work starts
-        for name in names:
-            fold_head(args.head_folds, name)
+    # every sequence's head exists before any work starts
+    heads = {n: fold_head(args.head_folds, n) for n in names} if args.head_folds else {}
     cfg = load_config(MaskBenchmarkConfig, args.config, args.overrides)
     progress = not args.quiet
     out = Path(args.out)
@@ -265,9 +258,9 @@ def run(args: argparse.Namespace) -> None:
         H0, W0 = gt.shape[1:]
         tracks, cameras, depth, geo_times = _geometry(video, geo_root / name, progress)
         seg_cfg = cfg.segmentation
-        if args.head_folds:
+        if heads:
             seg_cfg = copy.deepcopy(seg_cfg)
-            seg_cfg.head.weights = str(fold_head(Path(args.head_folds), name))
+            seg_cfg.head.weights = str(heads[name])
         t0 = time.process_time()
         masks = segment_video(
             video, tracks, cameras, depth, seg_cfg, model=model, backbone=backbone

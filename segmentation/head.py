@@ -109,6 +109,18 @@ def head_weights_path(cfg: HeadConfig | None = None) -> Path:
     return Path(cfg.weights) if cfg.weights else DEFAULT_HEAD_WEIGHTS
 
 
+def add_head_folds_argument(parser) -> None:
+    """The benchmarks' ``--head-folds DIR`` option (see :func:`fold_head`)."""
+    parser.add_argument(
+        "--head-folds",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="each sequence's masks from the mask head DIR/NAME.pt (written by "
+        "`apps/train_mask_head.py --leave-one-out`: a head that never saw the sequence)",
+    )
+
+
 def fold_head(folds: str | Path, name: str) -> Path:
     """The leave-one-out head of a video, ``folds/NAME.pt`` (benchmarks' ``--head-folds``); exits
     with a message when it is missing."""

@@ -112,6 +112,7 @@ def synthetic_samples(
     cfg: HeadTrainConfig, seg: SegmentationConfig | None = None, *, progress: bool = True
 ) -> list[Sample]:
     """Generated clips' windows, classified and splatted as the pipeline does (cached)."""
+    from common.config import to_dict
     from recon.synthetic import make_clip
     from segmentation.backbone import semantic_maps
     from segmentation.features import WindowFeatures
@@ -119,16 +120,14 @@ def synthetic_samples(
     from segmentation.synthdata import make_training_window
 
     seg = seg or SegmentationConfig()
-    model = None
+    if cfg.synthetic_clips <= 0:
+        return []
+    model, feat_cfg, backbone, digest = _stage_models(seg)
+    key = {"data": to_dict(cfg.data), "classifier": digest, "frames": cfg.synthetic_frames}
     folder = Path(cfg.cache) / "synthetic"
     out = []
     for i in tqdm(range(cfg.synthetic_clips), desc="generated clips", disable=not progress):
         seed = cfg.synthetic_seed + i
-        if model is None:
-            model, feat_cfg, backbone, digest = _stage_models(seg)
-            from common.config import to_dict
-
-            key = {"data": to_dict(cfg.data), "classifier": digest, "frames": cfg.synthetic_frames}
         info = {**key, "seed": seed}
         path = folder / f"{seed}.npz"
         s = _load(path, str(seed), info)
@@ -176,15 +175,13 @@ def video_samples(
     from segmentation.benchmark import _geometry
     from segmentation.masks import coarse_evidence
 
-    seg = seg or SegmentationConfig()
+    seg = copy.deepcopy(seg or SegmentationConfig())
     geo_root = Path(geometry) if geometry else Path(cfg.cache) / "geometry"
-    model = None
+    if not names:
+        return {}
+    model, seg.features, backbone, digest = _stage_models(seg)
     out = {}
     for name in tqdm(names, desc="videos", disable=not progress):
-        if model is None:
-            model, feat_cfg, backbone, digest = _stage_models(seg)
-            seg = copy.deepcopy(seg)
-            seg.features = feat_cfg
         info = {
             "classifier": digest,
             "width": cfg.width,
@@ -229,7 +226,6 @@ def _batch(
     sems, frames, coarse, gts = [], [], [], []
     for s, j in pool:
         H, W = s.coarse.shape[1:]
-        h8, w8 = s.sem.shape[-2:]
         ch_, cw_ = min(ch, H // stride * stride), min(cw, W // stride * stride)
         a = int(rng.integers(0, (H - ch_) // stride + 1))
         b = int(rng.integers(0, (W - cw_) // stride + 1))

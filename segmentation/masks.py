@@ -40,7 +40,13 @@ from segmentation.head import (
     supported_regions,
 )
 from segmentation.network import NetworkConfig, TrajectoryClassifier
-from segmentation.refine import RefineConfig, build_segmenter, lab_image, refine_masks
+from segmentation.refine import (
+    RefineConfig,
+    build_segmenter,
+    lab_image,
+    refine_mask_sets,
+    refine_masks,
+)
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "segmenter.pt"
 
@@ -384,13 +390,12 @@ def segment_video(
     ev = coarse_evidence(
         video, tracks, cameras, depth, cfg, model=model, backbone=backbone, progress=progress
     )
-    final = final_masks(ev, cfg, head=head, progress=progress)
-    motion = None
-    if head is not None or (cfg.head.enabled and head_weights_path(cfg.head).is_file()):
-        # what moves against the cameras, for the checks that look at it (the pipeline's
-        # frame-filling-object warning): the head keeps only what looks like an object
-        plain = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, enabled=False))
-        motion = final_masks(ev, plain)
+    # with a head, also what moves against the cameras (Algorithm 1 on the coarse masks) for the
+    # checks that look at it (the pipeline's frame-filling-object warning): the head keeps only
+    # what looks like an object
+    final, motion = _final_and_motion(
+        ev, cfg, _resolve_head(cfg, head), motion=True, progress=progress
+    )
     return Masks(coarse=ev.coarse, final=final, motion=motion)
 
 
@@ -405,21 +410,46 @@ def final_masks(
     its threshold, less the regions that the coarse mask does not support (``head.min_support``),
     then Algorithm 1 on it with ``head.then_refine``; or Algorithm 1 on the coarse masks when the
     head is off or has no weights."""
-    if head is None and cfg.head.enabled:
-        path = head_weights_path(cfg.head)
-        if path.is_file() or cfg.head.weights is not None:  # a named file must exist
-            device = torch.device(cfg.device) if cfg.device else None
-            head, _ = load_head(path, device)
+    return _final_and_motion(ev, cfg, _resolve_head(cfg, head), motion=False, progress=progress)[0]
+
+
+def _resolve_head(cfg: SegmentationConfig, head: MaskHead | None) -> MaskHead | None:
+    """``head``, else the configured head (None when it is off, or when the shipped weights do not
+    exist; weights that are named must exist)."""
+    if head is not None or not cfg.head.enabled:
+        return head
+    path = head_weights_path(cfg.head)
+    if not path.is_file() and cfg.head.weights is None:
+        return None
+    return load_head(path, torch.device(cfg.device) if cfg.device else None)[0]
+
+
+def _final_and_motion(
+    ev: CoarseEvidence,
+    cfg: SegmentationConfig,
+    head: MaskHead | None,
+    *,
+    motion: bool,
+    progress: bool,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The final masks, and with ``motion`` and a head Algorithm 1 on the coarse masks too (None
+    without a head: the final masks are those). Algorithm 1 sets each frame's image once for
+    both."""
     segmenter = build_segmenter(cfg.refine)
-    if head is not None:
-        seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse) > cfg.head.threshold
-        if cfg.head.min_support is not None:
-            evidence = ev.coarse > cfg.threshold
-            seeds = np.stack(
-                [supported_regions(m, c, cfg.head.min_support) for m, c in zip(seeds, evidence)]
-            )
-        if not cfg.head.then_refine:
-            return seeds
-    else:
-        seeds = ev.coarse > cfg.threshold
-    return refine_masks(ev.frames, seeds, segmenter, cfg.refine, features=ev.sem, progress=progress)
+    plain = ev.coarse > cfg.threshold
+    if head is None:
+        final = refine_masks(
+            ev.frames, plain, segmenter, cfg.refine, features=ev.sem, progress=progress
+        )
+        return final, None
+    seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse) > cfg.head.threshold
+    if cfg.head.min_support is not None:
+        seeds = np.stack(
+            [supported_regions(m, c, cfg.head.min_support) for m, c in zip(seeds, plain)]
+        )
+    sets = ([seeds] if cfg.head.then_refine else []) + ([plain] if motion else [])
+    refined = refine_mask_sets(
+        ev.frames, sets, segmenter, cfg.refine, features=ev.sem, progress=progress
+    )
+    final = refined.pop(0) if cfg.head.then_refine else seeds
+    return final, refined[0] if motion else None

@@ -121,33 +121,51 @@ def refine_masks(
     progress: bool = False,
 ) -> np.ndarray:
     """Algorithm 1 on every frame (seeded per frame from ``cfg.seed``). Returns [N, H, W] bool."""
+    return refine_mask_sets(frames, [coarse], segmenter, cfg, features=features, progress=progress)[
+        0
+    ]
+
+
+def refine_mask_sets(
+    frames: np.ndarray,  # [N, H, W, 3] uint8
+    seed_sets: list[np.ndarray],  # each [N, H, W] bool
+    segmenter: PromptSegmenter,
+    cfg: RefineConfig | None = None,
+    *,
+    features: np.ndarray | None = None,
+    progress: bool = False,
+) -> list[np.ndarray]:
+    """:func:`refine_masks` of several seed masks of the same frames, each frame's image set once
+    for all of them: the same results as one call per set."""
     from tqdm import tqdm
 
     cfg = cfg or RefineConfig()
-    if frames.shape[:3] != coarse.shape:
-        raise ValueError(
-            f"refine_masks: frames {frames.shape} and coarse masks {coarse.shape} disagree"
-        )
+    for coarse in seed_sets:
+        if frames.shape[:3] != coarse.shape:
+            raise ValueError(
+                f"refine_masks: frames {frames.shape} and coarse masks {coarse.shape} disagree"
+            )
     if not cfg.enabled:
-        return coarse.astype(bool).copy()
-    out = np.zeros(coarse.shape, bool)
+        return [coarse.astype(bool).copy() for coarse in seed_sets]
+    outs = [np.zeros(coarse.shape, bool) for coarse in seed_sets]
     for i in tqdm(range(len(frames)), desc="refine", disable=not progress, leave=False):
-        if not coarse[i].any():
+        todo = [k for k, coarse in enumerate(seed_sets) if coarse[i].any()]
+        if not todo:
             continue
         if features is not None and isinstance(segmenter, RegionSegmenter):
             segmenter.set_image(frames[i], features=features[i])
         else:
             segmenter.set_image(frames[i])
-        rng = np.random.default_rng([cfg.seed, i])
-        out[i] = refine_mask(
-            coarse[i],
-            segmenter,
-            beta=cfg.beta,
-            gamma=cfg.gamma,
-            seed=rng,
-            max_queries=cfg.max_queries,
-        )
-    return out
+        for k in todo:
+            outs[k][i] = refine_mask(
+                seed_sets[k][i],
+                segmenter,
+                beta=cfg.beta,
+                gamma=cfg.gamma,
+                seed=np.random.default_rng([cfg.seed, i]),
+                max_queries=cfg.max_queries,
+            )
+    return outs
 
 
 # ----------------------------------------------------------------------------- default backend

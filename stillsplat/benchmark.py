@@ -400,14 +400,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1,
         help="local backend: sequences run in this many processes at once (default 1)",
     )
-    p.add_argument(
-        "--head-folds",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="each sequence's masks from the mask head DIR/NAME.pt (written by "
-        "`apps/train_mask_head.py --leave-one-out`: a head that never saw the sequence)",
-    )
+    from segmentation.head import add_head_folds_argument
+
+    add_head_folds_argument(p)
     p.add_argument("--verbose", action="store_true", help="show the pipeline's progress")
 
 

@@ -8,6 +8,7 @@ from segmentation.refine import (
     Sam2Segmenter,
     build_segmenter,
     refine_mask,
+    refine_mask_sets,
     refine_masks,
     sam2_available,
 )
@@ -139,6 +140,21 @@ def test_region_segmenter_recovers_objects_from_small_seeds():
     # the ablation switch returns the coarse mask unchanged
     off = refine_masks(img[None], coarse[None], seg, RefineConfig(enabled=False))[0]
     assert np.array_equal(off, coarse)
+
+
+def test_several_seed_sets_refine_as_one_call_each():
+    img, gt = _two_blobs_image()
+    cfg = RefineConfig(superpixel_px=6)
+    frames = np.stack([img, img[::-1].copy()])
+    a = np.zeros((2, *gt.shape), bool)
+    a[0, 13:27, 13:32] = True
+    b = np.zeros_like(a)
+    b[:, 38:52, 53:77] = True  # frame 1 of `a` is empty, of `b` not
+    got = refine_mask_sets(frames, [a, b], build_segmenter(cfg), cfg)
+    for seeds, out in zip((a, b), got):
+        np.testing.assert_array_equal(out, refine_masks(frames, seeds, build_segmenter(cfg), cfg))
+    with pytest.raises(ValueError, match="disagree"):
+        refine_mask_sets(frames, [a, b[:1]], build_segmenter(cfg), cfg)
 
 
 def test_region_segmenter_uses_semantic_features():
