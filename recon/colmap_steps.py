@@ -46,21 +46,30 @@ def quiet_colmap(verbose: bool) -> Iterator[None]:
         pycolmap.logging.minloglevel = old
 
 
-def bundle_adjust(rec, options) -> None:
+def bundle_adjust(rec, options, *, ceres: bool = False):
     """Bundle-adjust ``rec`` in place as ``pycolmap.bundle_adjustment`` does (every registered
     image, the gauge fixed by two cameras, observations behind a camera dropped first), without
     calling it: it resets glog's flags, after which glog writes log files into the system temp
-    folder. On one thread the two give the same result bit for bit."""
+    folder. On one thread the two give the same result bit for bit. Returns the solved adjuster
+    (``ceres``: a Ceres one, for ``pycolmap.estimate_ba_covariance``), or None when nothing is
+    registered."""
     pycolmap = load_pycolmap()
     if rec.num_reg_frames() == 0:
-        return
+        return None
     pycolmap.ObservationManager(rec).filter_observations_with_negative_depth()
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    create = (
+        pycolmap.create_default_ceres_bundle_adjuster
+        if ceres
+        else pycolmap.create_default_bundle_adjuster
+    )
+    adjuster = create(options, config, rec)
+    adjuster.solve()
     rec.update_point_3d_errors()
+    return adjuster
 
 
 @dataclass(frozen=True)

@@ -234,7 +234,7 @@ def static_consistency(
     return {"frac": frac, "region": region, "pixels": n_total, "pairs": pairs}
 
 
-def _sampson(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+def sampson_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     """Sampson distance (pixels) of the matches xa -> xb [M, 2] to the fundamental matrix F."""
     a = np.c_[xa, np.ones(len(xa))]
     b = np.c_[xb, np.ones(len(xb))]
@@ -284,7 +284,7 @@ def track_support(
         F, _ = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, tol_px, 0.999)
         if F is None or F.shape[0] < 3:
             continue
-        fund = int((_sampson(F[:3], xa, xb) < tol_px).sum())
+        fund = int((sampson_distance(F[:3], xa, xb) < tol_px).sum())
         cam = int(
             (
                 static_residual(xa, xb, K[a], K[b], T_cam_world[a], T_cam_world[b], min_depth)

@@ -2,9 +2,22 @@
 
     cameras, points = estimate_cameras(video, CameraConfig(), masks=None, workdir=None)
 
-Default backend: COLMAP through pycolmap on the CPU. SIFT features are extracted once (dynamic
-pixels masked out when masks are known), matched sequentially, then mapping paths are tried in
-order until one passes the acceptance checks:
+Default backend: COLMAP through pycolmap on the CPU. Given the dense tracks
+(``estimate_cameras(..., tracks=)``, as the pipeline does), the first path is
+
+0. ``tracks``       structure from motion on the dense tracks alone (``recon.track_sfm``: focal
+   length from the fundamental matrices of frame pairs, then free in bundle adjustment;
+   incremental poses; rounds that drop the tracks no static point explains). Its model must pass
+   the checks below, explain the tracks nearly as well as fitted fundamental matrices
+   (``track_path_max_gap``), and explain clearly more of them than the rotation-only model
+   (``track_sfm.min_parallax_gain``); when it explains no more than the rotation, translation is
+   not observable and the rotation-only model is taken. It runs on pans too (a rotation fitted to
+   neighbouring frames can leave out the parallax the tracks show over longer gaps), not on a
+   still camera.
+
+Otherwise, SIFT features are extracted once (dynamic pixels masked out when masks are known),
+matched sequentially, then mapping paths are tried in order until one passes the acceptance
+checks:
 
 1. ``incremental``  incremental mapping, one shared camera with free focal length (a few seeds:
    the mapper is randomised and sometimes fails on a clip it usually solves);
@@ -79,6 +92,7 @@ from recon.colmap_steps import (
 )
 from recon.pose_checks import (
     StaticCheckConfig,
+    border_band,
     camera_motion_px,
     min_scene_depth,
     static_consistency,
@@ -87,9 +101,11 @@ from recon.pose_checks import (
 from recon.poses import Model, interpolate_poses, normalize_gauge
 from recon.rotation_model import RotationModelConfig, far_shell_points, fit_rotation_model
 from recon.track_ba import TrackBAConfig, refine_with_tracks
+from recon.track_sfm import TrackSfMConfig, solve_on_tracks
+from recon.tracks import masks_at_tracks
 from recon.types import Cameras, SparsePoints, Tracks, Video
 
-PATHS = ("incremental", "fixed_focal", "global", "rotation_only")
+PATHS = ("tracks", "incremental", "fixed_focal", "global", "rotation_only")
 COLMAP_PATHS = MAPPERS
 # the COLMAP paths run on the dense tracks instead of SIFT matches (CameraConfig.track_paths)
 TRACK_PATHS = tuple(f"tracks_{p}" for p in COLMAP_PATHS)
@@ -142,6 +158,7 @@ class CameraConfig:
     pan_max_residual_px: float = 0.5  # ... this well makes the clip a pure pan (rotation_only)
     rotation: RotationModelConfig = field(default_factory=RotationModelConfig)
     track_ba: TrackBAConfig = field(default_factory=TrackBAConfig)  # refinement on the dense tracks
+    track_sfm: TrackSfMConfig = field(default_factory=TrackSfMConfig)  # the "tracks" path
     verbose: bool = False  # let COLMAP print its log
 
 
@@ -395,6 +412,17 @@ class _PathSearch:
     def run(self) -> tuple[Cameras, SparsePoints]:
         cfg = self.cfg
         colmap_paths = self._colmap_paths()
+        if "tracks" in cfg.paths and self.tracks is not None and not self._still():
+            # the tracks path first, a pan included: a rotation fitted to neighbouring frames
+            # leaves out parallax that the tracks show over longer gaps, and the path's model
+            # is taken only if it explains clearly more of them than the rotation does
+            pan = {k: self.info.pop(k) for k in ("motion_kind", "reason") if k in self.info}
+            result = self._track_path()
+            if result is not None:
+                return result
+            self.info.update(pan)
+            if self.info.get("motion_kind") == "rotation":
+                colmap_paths = []
         with quiet_colmap(cfg.verbose):
             if colmap_paths:
                 self._features()
@@ -425,7 +453,7 @@ class _PathSearch:
         cfg, video, info = self.cfg, self.video, self.info
         motion = camera_motion_px(video.frames, self.masks, cfg.static.border_frac)
         info["camera_motion_px"] = motion
-        paths = [p for p in cfg.paths if p != "rotation_only"]
+        paths = [p for p in cfg.paths if p in COLMAP_PATHS]
         if motion < cfg.still_camera_px and "rotation_only" in cfg.paths:
             info["reason"] = f"the camera does not move (median image motion {motion:.2f} px)"
             info["motion_kind"] = "still"
@@ -598,6 +626,106 @@ class _PathSearch:
                 f"matrices (gap > {cfg.track_path_max_gap})"
             ]
         return []
+
+    def _still(self) -> bool:
+        return self.info.get("motion_kind") == "still"
+
+    def _track_path(self) -> tuple[Cameras, SparsePoints] | None:
+        """The ``tracks`` path (recon.track_sfm) and its checks; its result, or None."""
+        cfg, video = self.cfg, self.video
+        if len(self.tracks.xy) != len(video):
+            raise ValueError(
+                f"tracks of {len(self.tracks.xy)} frames do not match the video's {len(video)}"
+            )
+        t0 = time.process_time()
+        self.bar.set_postfix_str("tracks")
+        with quiet_colmap(cfg.verbose):
+            res = solve_on_tracks(
+                self.tracks,
+                video.width,
+                video.height,
+                cfg.track_sfm,
+                masks=self.masks,
+                focal_px=cfg.fixed_focal,
+            )
+        record: dict[str, Any] = {"path": "tracks", "track_sfm": res.info}
+        if res.T is None:
+            record.update({"passed": False, "reasons": ["no starting pair of frames"]})
+        else:
+            n = len(video)
+            model = Model(
+                np.tile(res.K, (n, 1, 1)),
+                res.T,
+                res.registered,
+                res.sparse_points(self.tracks, video.frames),
+                0.0,
+                res.reproj_px,
+            )
+            figures, reasons = check_model(model, video, cfg, self.masks)
+            if model.registered.sum() >= 2:
+                reasons += self._track_support_check(model, figures)
+            # model selection: on the static part of the image (the static pixels when masks
+            # are known, else the image border: a followed subject in the middle is explained
+            # by a camera orbiting it as well as by a pan), the poses must explain clearly more
+            # of the tracks than a rotation
+            region = self._region_tracks()
+            rotation = self._rotation_support(region)
+            T = interpolate_poses(model.T, model.registered)
+            general = track_support_of(region.xy, region.visible, model.K, T, model.points.xyz)[
+                "cameras"
+            ]
+            figures["selection"] = {
+                "region": "static" if self.masks is not None else "border",
+                "poses_track_support": general,
+                "rotation_track_support": rotation,
+            }
+            gain = cfg.track_sfm.min_parallax_gain
+            if rotation is not None and general is not None and general < rotation + gain:
+                reasons.append(
+                    f"on the {figures['selection']['region']} tracks the poses explain {general}, "
+                    f"a rotation {rotation}: no parallax to observe translation "
+                    f"(a gain of {gain} is needed)"
+                )
+                self.info["reason"] = reasons[-1]
+                self.info["motion_kind"] = "rotation"
+            record.update({**figures, "passed": not reasons, "reasons": reasons})
+            if not reasons:
+                record["cpu_s"] = time.process_time() - t0
+                self.attempts.append(record)
+                self.info["reason"] = "passed all checks"
+                self.info["checks"] = figures
+                self.info["focal"] = {
+                    "px": res.info["focal_px"],
+                    "std_px": res.info["focal_std_px"],
+                    "start_px": res.info["start_focal_px"],
+                    "source": res.info["focal_source"] + ", then bundle adjustment",
+                }
+                return finish(model, video, "tracks", {**self.info, **figures})
+        record["cpu_s"] = time.process_time() - t0
+        self.attempts.append(record)
+        return None
+
+    def _region_tracks(self) -> Tracks:
+        """The tracks, visible only where they are on static pixels (masks known) or in the
+        image border band (``cfg.static.border_frac``)."""
+        tracks, (n, h, w) = self.tracks, self.video.frames.shape[:3]
+        if self.masks is not None:
+            region = ~self.masks
+        else:
+            region = np.broadcast_to(border_band(h, w, self.cfg.static.border_frac), (n, h, w))
+        return Tracks(tracks.xy, masks_at_tracks(region, tracks.xy, tracks.visible))
+
+    def _rotation_support(self, tracks: Tracks) -> float | None:
+        """Share of ``tracks`` that the rotation-only model explains (``track_support``)."""
+        if "rotation_only" not in self.cfg.paths:
+            return None
+        if self.rotation is None:
+            t0 = time.process_time()
+            model, info = rotation_only_model(self.video, self.cfg, self.masks, self.progress)
+            self.rotation = (model, info, time.process_time() - t0)
+        model = self.rotation[0]
+        support = track_support_of(tracks.xy, tracks.visible, model.K, model.T, model.points.xyz)
+        return support["cameras"]
 
     # --- fallbacks
 

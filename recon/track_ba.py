@@ -53,7 +53,7 @@ class TrackBAConfig:
     seed: int = 0
 
 
-def _triangulate(xy: np.ndarray, vis: np.ndarray, P: np.ndarray) -> np.ndarray:
+def triangulate_tracks(xy: np.ndarray, vis: np.ndarray, P: np.ndarray) -> np.ndarray:
     """DLT points [K, 3] of tracks xy [N, K, 2] (visible [N, K]) under projections P [N, 3, 4]."""
     r1 = xy[..., 0:1] * P[:, None, 2] - P[:, None, 0]  # [N, K, 4]
     r2 = xy[..., 1:2] * P[:, None, 2] - P[:, None, 1]
@@ -96,9 +96,10 @@ def _support(
     return float(res["cameras"]) if res["cameras"] is not None else 0.0
 
 
-def select_tracks(tracks: Tracks, masks: np.ndarray | None, cfg: TrackBAConfig) -> np.ndarray:
+def select_tracks(tracks: Tracks, masks: np.ndarray | None, cfg: Any) -> np.ndarray:
     """Indices of the tracks used: visible in ``min_length`` frames, never on a known dynamic
-    pixel."""
+    pixel (grown by ``mask_dilate_px``), at most ``max_tracks`` drawn with ``seed``; ``cfg`` is
+    a ``TrackBAConfig`` or a ``recon.track_sfm.TrackSfMConfig``."""
     vis = tracks.visible
     ok = vis.sum(0) >= cfg.min_length
     if masks is not None:
@@ -226,7 +227,7 @@ def refine_with_tracks(
     xy = np.where(vis[..., None], np.nan_to_num(tracks.xy[:, ids].astype(np.float64)), 0.0)
     K, T = cameras.K, cameras.T_cam_world
     P = K @ T[:, :3, :]
-    X = _triangulate(xy, vis, P)
+    X = triangulate_tracks(xy, vis, P)
     proj, z = _project(P, X)
     err = np.linalg.norm(proj - xy, axis=-1)
     # a point must lie in front of every camera that sees it and roughly explain its track

@@ -102,6 +102,24 @@ def test_followed_subject_does_not_fool_the_cameras():
     assert "camera does not move" not in cams.info["reason"]
 
 
+def test_a_followed_subject_does_not_make_the_tracks_path_take_a_pan_for_an_orbit():
+    """A pan with a subject fixed in the image: a camera orbiting the subject explains all the
+    tracks (0.99 against the rotation's 0.86), but on the border's tracks it explains no more
+    than the rotation does, so the rotation-only model is taken."""
+    from recon.tracks import compute_tracks
+
+    frames, Rs, K, _ = pan_clip(n=6, subject_frac=0.3)
+    v = Video(frames, [f"{i}.png" for i in range(6)])
+    cams, _ = estimate_cameras(v, CameraConfig(num_threads=1), tracks=compute_tracks(frames))
+    first = cams.info["attempts"][0]
+    assert first["path"] == "tracks" and not first["passed"]
+    sel = first["selection"]
+    assert sel["region"] == "border"
+    assert sel["poses_track_support"] < sel["rotation_track_support"] + 0.05
+    assert cams.info["path"] == "rotation_only"
+    assert camera_errors(cams, _gt(Rs, K, v.width, v.height))["rot_err_deg_median"] <= 0.5
+
+
 def test_masks_reach_feature_extraction(tmp_path):
     import cv2
 
@@ -216,6 +234,40 @@ def test_dense_tracks_rescue_footage_with_too_few_sift_features():
     assert any("fundamental" in r for a in cams.info["attempts"] for r in a["reasons"])
     with pytest.raises(ValueError, match="track_paths: unknown"):
         estimate_cameras(clip.video, dataclasses.replace(cfg, track_paths=("rotation_only",)))
+
+
+@pytest.mark.slow
+def test_the_tracks_path_comes_first_and_keeps_its_checks(tmp_path):
+    """Given the dense tracks, the default paths start with the tracks path (GRIC, focal length
+    from the fundamental matrices, incremental poses in rounds), whose model must pass the same
+    checks as the others; cameras.json records what it did."""
+    import json
+
+    from recon.types import Tracks
+
+    clip = _orbit_clip(10)
+    ys, xs = np.mgrid[1:144:4, 1:240:4]
+    queries = np.concatenate(
+        [np.stack([np.full(xs.size, f), xs.ravel() + 0.5, ys.ravel() + 0.5], 1) for f in (0, 5, 9)]
+    )
+    tracks, _ = clip.gt_tracks(queries.astype(float))
+    tracks = Tracks(tracks.xy, tracks.visible)
+    cfg = CameraConfig(num_threads=1, min_points=300)
+    cams, pts = estimate_cameras(clip.video, cfg, tracks=tracks)
+    assert cams.info["path"] == "tracks", cams.info["attempts"]
+    first = cams.info["attempts"][0]
+    assert first["path"] == "tracks" and first["passed"]
+    assert first["track_sfm"]["motion_model"]["general"]
+    err = camera_errors(cams, clip.cameras)
+    assert err["rot_err_deg_median"] <= 0.3 and err["focal_err_rel"] <= 0.05, err
+    assert len(pts) >= 300 and pts.obs_frame is not None
+    cams.save(tmp_path / "cameras.json")
+    assert json.loads((tmp_path / "cameras.json").read_text())["info"]["path"] == "tracks"
+    # a model that fails a check is not used: the cascade after it runs as before
+    strict = dataclasses.replace(cfg, max_reproj_px=1e-6, paths=("tracks", "rotation_only"))
+    cams, _ = estimate_cameras(clip.video, strict, tracks=tracks)
+    assert cams.info["path"] == "rotation_only"
+    assert not cams.info["attempts"][0]["passed"]
 
 
 def test_colmap_then_opencv_png_import_order():
