@@ -632,11 +632,16 @@ class _PathSearch:
 
     def _track_path(self) -> tuple[Cameras, SparsePoints] | None:
         """The ``tracks`` path (recon.track_sfm) and its checks; its result, or None."""
-        cfg, video = self.cfg, self.video
-        if len(self.tracks.xy) != len(video):
+        if len(self.tracks.xy) != len(self.video):
             raise ValueError(
-                f"tracks of {len(self.tracks.xy)} frames do not match the video's {len(video)}"
+                f"tracks of {len(self.tracks.xy)} frames do not match the video's {len(self.video)}"
             )
+        return self._track_attempt(self.cfg.fixed_focal)[0]
+
+    def _track_attempt(self, start_focal: float) -> tuple[tuple | None, float]:
+        """One run of the tracks path from ``start_focal`` (0: the fundamental matrices'
+        estimate); (its result or None, the focal length it started from)."""
+        cfg, video = self.cfg, self.video
         t0 = time.process_time()
         self.bar.set_postfix_str("tracks")
         with quiet_colmap(cfg.verbose):
@@ -646,9 +651,10 @@ class _PathSearch:
                 video.height,
                 cfg.track_sfm,
                 masks=self.masks,
-                focal_px=cfg.fixed_focal,
+                start_focal_px=start_focal,
             )
         record: dict[str, Any] = {"path": "tracks", "track_sfm": res.info}
+        start = float(res.info.get("start_focal_px", np.nan))
         if res.T is None:
             record.update({"passed": False, "reasons": ["no starting pair of frames"]})
         else:
@@ -697,13 +703,13 @@ class _PathSearch:
                 self.info["focal"] = {
                     "px": res.info["focal_px"],
                     "std_px": res.info["focal_std_px"],
-                    "start_px": res.info["start_focal_px"],
+                    "start_px": start,
                     "source": res.info["focal_source"] + ", then bundle adjustment",
                 }
-                return finish(model, video, "tracks", {**self.info, **figures})
+                return finish(model, video, "tracks", {**self.info, **figures}), start
         record["cpu_s"] = time.process_time() - t0
         self.attempts.append(record)
-        return None
+        return None, start
 
     def _region_tracks(self) -> Tracks:
         """The tracks, visible only where they are on static pixels (masks known) or in the

@@ -503,7 +503,7 @@ def solve_on_tracks(
     cfg: TrackSfMConfig | None = None,
     *,
     masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic
-    focal_px: float = 0.0,  # known focal length (0 = estimate it)
+    start_focal_px: float = 0.0,  # start the focal length here (0: the F matrices' estimate)
 ) -> TrackSfMResult:
     """The general model's cameras on the tracks, or ``general=False`` (see module docstring)."""
     cfg = cfg or TrackSfMConfig()
@@ -514,12 +514,12 @@ def solve_on_tracks(
     mm = motion_model(xy, vis, width, height, cfg)
     static_share = mm.pop("static_share")
     info["motion_model"] = mm
-    f = focal_px or mm.get("focal_px", float("nan"))
+    f = start_focal_px or mm.get("focal_px", float("nan"))
     if not np.isfinite(f):
         f = 1.2 * max(width, height)
         info["focal_source"] = "prior 1.2 max(W, H) (no focal from the fundamental matrices)"
     else:
-        info["focal_source"] = "given" if focal_px else "fundamental matrices"
+        info["focal_source"] = "given start" if start_focal_px else "fundamental matrices"
     info["start_focal_px"] = float(f)
     K = np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
     # round 0 leaves out the tracks outside most pairs' rigid consensus
