@@ -461,9 +461,7 @@ class _PathSearch:
         if "rotation_only" in cfg.paths and paths and cfg.pan_min_inlier_frac <= 1:
             # A pure pan: structure from motion has no baseline (its focal length is unobservable
             # and a wrong one makes COLMAP invent parallax), the rotation-only model is exact.
-            t0 = time.process_time()
-            r_model, r_info = rotation_only_model(video, cfg, self.masks, self.progress)
-            self.rotation = (r_model, r_info, time.process_time() - t0)
+            _, r_info, _ = self._rotation_fit()
             frac, res = r_info.get("inlier_frac", 0.0), r_info.get("median_residual_px", np.inf)
             info["pure_rotation_test"] = {"inlier_frac": frac, "median_residual_px": res}
             if frac >= cfg.pan_min_inlier_frac and res <= cfg.pan_max_residual_px:
@@ -636,11 +634,6 @@ class _PathSearch:
             raise ValueError(
                 f"tracks of {len(self.tracks.xy)} frames do not match the video's {len(self.video)}"
             )
-        return self._track_attempt(self.cfg.fixed_focal)[0]
-
-    def _track_attempt(self, start_focal: float) -> tuple[tuple | None, float]:
-        """One run of the tracks path from ``start_focal`` (0: the fundamental matrices'
-        estimate); (its result or None, the focal length it started from)."""
         cfg, video = self.cfg, self.video
         t0 = time.process_time()
         self.bar.set_postfix_str("tracks")
@@ -651,10 +644,9 @@ class _PathSearch:
                 video.height,
                 cfg.track_sfm,
                 masks=self.masks,
-                start_focal_px=start_focal,
+                start_focal_px=cfg.fixed_focal,
             )
         record: dict[str, Any] = {"path": "tracks", "track_sfm": res.info}
-        start = float(res.info.get("start_focal_px", np.nan))
         if res.T is None:
             record.update({"passed": False, "reasons": ["no starting pair of frames"]})
         else:
@@ -703,13 +695,13 @@ class _PathSearch:
                 self.info["focal"] = {
                     "px": res.info["focal_px"],
                     "std_px": res.info["focal_std_px"],
-                    "start_px": start,
+                    "start_px": res.info["start_focal_px"],
                     "source": res.info["focal_source"] + ", then bundle adjustment",
                 }
-                return finish(model, video, "tracks", {**self.info, **figures}), start
+                return finish(model, video, "tracks", {**self.info, **figures})
         record["cpu_s"] = time.process_time() - t0
         self.attempts.append(record)
-        return None, start
+        return None
 
     def _region_tracks(self) -> Tracks:
         """The tracks, visible only where they are on static pixels (masks known) or in the
@@ -721,15 +713,19 @@ class _PathSearch:
             region = np.broadcast_to(border_band(h, w, self.cfg.static.border_frac), (n, h, w))
         return Tracks(tracks.xy, masks_at_tracks(region, tracks.xy, tracks.visible))
 
-    def _rotation_support(self, tracks: Tracks) -> float | None:
-        """Share of ``tracks`` that the rotation-only model explains (``track_support``)."""
-        if "rotation_only" not in self.cfg.paths:
-            return None
+    def _rotation_fit(self) -> tuple[Model, dict, float]:
+        """The rotation-only model, its info and the CPU seconds of its fit (fitted once)."""
         if self.rotation is None:
             t0 = time.process_time()
             model, info = rotation_only_model(self.video, self.cfg, self.masks, self.progress)
             self.rotation = (model, info, time.process_time() - t0)
-        model = self.rotation[0]
+        return self.rotation
+
+    def _rotation_support(self, tracks: Tracks) -> float | None:
+        """Share of ``tracks`` that the rotation-only model explains (``track_support``)."""
+        if "rotation_only" not in self.cfg.paths:
+            return None
+        model = self._rotation_fit()[0]
         support = track_support_of(tracks.xy, tracks.visible, model.K, model.T, model.points.xyz)
         return support["cameras"]
 
@@ -748,12 +744,8 @@ class _PathSearch:
 
     def _rotation_only_result(self) -> tuple[Cameras, SparsePoints]:
         cfg, video, info = self.cfg, self.video, self.info
-        t0 = time.process_time()
-        if self.rotation is None:
-            model, rinfo = rotation_only_model(video, cfg, self.masks, self.progress)
-        else:
-            model, rinfo, dt = self.rotation
-            t0 -= dt
+        model, rinfo, dt = self._rotation_fit()
+        t0 = time.process_time() - dt  # the attempt's time includes the fit
         figures = {
             "registered": len(video),
             "frames": len(video),

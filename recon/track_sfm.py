@@ -19,8 +19,8 @@ a few hundred features per small frame. This path uses them as the only correspo
 4. **Poses, incrementally**: the pair with the most essential-matrix inliers among those with
    enough parallax starts the model; the other frames are added outwards from it by PnP
    (RANSAC) on the triangulated tracks, new tracks triangulated as they gain a baseline, and the
-   whole model bundle-adjusted (Ceres through pycolmap, Cauchy loss) every few frames and at the
-   end with the shared focal length free.
+   whole model bundle-adjusted (Ceres through pycolmap, Cauchy loss) each time it has grown by
+   ``ba_growth`` and at the end with the shared focal length free.
 5. **Rounds**: every track's reprojection error under the result measures how well a static
    point explains it; tracks above ``outlier_px`` (moving objects) are dropped, the rest
    triangulated again with the poses and the model adjusted again, ``rounds`` times at most.
@@ -505,7 +505,8 @@ def solve_on_tracks(
     masks: np.ndarray | None = None,  # [N, H, W] bool, True = dynamic
     start_focal_px: float = 0.0,  # start the focal length here (0: the F matrices' estimate)
 ) -> TrackSfMResult:
-    """The general model's cameras on the tracks, or ``general=False`` (see module docstring)."""
+    """The cameras solved on the tracks and what was measured on the way (``info``); ``T`` is
+    None when no pair of frames can start the model (see the module docstring)."""
     cfg = cfg or TrackSfMConfig()
     ids = select_tracks(tracks, masks, cfg)
     vis = tracks.visible[:, ids]
@@ -535,8 +536,7 @@ def solve_on_tracks(
         if solved is None:
             rounds.append({"round": r, "failed": "no starting pair"})
             break
-        K_r, T, reg, X, tri, rinfo = solved
-        tri &= use
+        K_r, T, reg, X, tri, rinfo = solved  # only used tracks have observations: tri <= use
         # every used track's error under the result: static points explain theirs
         v = vis & reg[:, None] & use[None]
         Xall = _triangulate(xy, v, K_r, T)
@@ -568,7 +568,7 @@ def solve_on_tracks(
             point_tracks=ids[tri],
             reproj_px=reproj,
         )
-        K = np.array([[K_r[0, 0], 0, width / 2.0], [0, K_r[0, 0], height / 2.0], [0, 0, 1.0]])
+        K = K_r  # the principal point stays at the centre in the adjustments
         if outliers.sum() < 0.01 * use.sum() or r == cfg.rounds - 1:
             break
         use &= ~outliers
