@@ -5,9 +5,12 @@
     masks.final   # [N, H, W] bool after refinement
 
 Coarse masks: every track of every window is classified by the trajectory classifier; its
-probability is splatted at its positions in the window's frames with a Gaussian whose width
-follows the track spacing, and normalised by the splatted weights (normalised convolution), so
-that the map interpolates between tracks. The splat is edge-aware (a joint bilateral filter
+probability (the mean over the windows that classified it) is splatted at its positions in those
+windows' frames and up to ``carry_frames`` frames beyond them, with a Gaussian whose width follows
+the track spacing, and normalised by the splatted weights (normalised convolution), so that the
+map interpolates between tracks. A window classifies a few thousand of the clip's tracks; carried,
+a frame holds the decisions of the tracks of the neighbouring windows as well, and a few wrong
+decisions weigh less among them. The splat is edge-aware (a joint bilateral filter
 guided by the frame): a track's weight also falls off with the colour difference between the
 pixel and the track's own pixel, so that an object's probability stops at its outline instead of
 spreading into the background beside it. Far from any track the probability is 0. Pixels above
@@ -62,6 +65,10 @@ class SegmentationConfig:
     # edge-aware splat: a track's weight also falls off with the Lab colour difference between it
     # and the pixel, with this width (chosen on synthetic validation clips); None = plain Gaussian
     splat_colour_sigma: float | None = 8.0
+    # a classified track's probability (the mean over the windows that classified it) is also
+    # splatted where the track is visible up to this many frames before and after them, so that
+    # each frame holds the decisions of every track it shows; 0 = only in the track's windows
+    carry_frames: int = 10
     max_tracks: int = 4096  # tracks per classifier call (larger windows are split)
     tracks_per_window: int | None = (
         None  # tracks classified per window; None = the weights' feature setting
@@ -246,8 +253,60 @@ def _bilateral_splat(
     return out_a.reshape(h, w).astype(np.float32), out_b.reshape(h, w).astype(np.float32)
 
 
+@dataclass
+class TrackSplats:
+    """Where tracks' probabilities are splatted: the frames [T], the tracks' positions [K, T, 2]
+    and visibility [K, T] in them (a window's tracks in its frames, or carried further)."""
+
+    frames: np.ndarray
+    xy: np.ndarray
+    visible: np.ndarray
+
+
+def carried_splats(
+    windows: list[WindowFeatures], probs: list[np.ndarray], tracks: Tracks, frames: int
+) -> tuple[list[TrackSplats], list[np.ndarray]]:
+    """Every classified track once, with its mean probability over the windows that classified it,
+    at its positions from ``frames`` frames before its first window to ``frames`` frames after its
+    last (where the track is visible). Grouped by the window in which a track was first
+    classified."""
+    n, m = tracks.visible.shape
+    total = np.zeros(m, np.float64)
+    count = np.zeros(m, np.int64)
+    first = np.full(m, n, np.int64)
+    last = np.full(m, -1, np.int64)
+    owner = np.full(m, -1, np.int64)
+    for k, (wf, p) in enumerate(zip(windows, probs)):
+        ids = wf.track_ids
+        np.add.at(total, ids, p)
+        np.add.at(count, ids, 1)
+        np.minimum.at(first, ids, int(wf.frames[0]))
+        np.maximum.at(last, ids, int(wf.frames[-1]))
+        owner[ids[owner[ids] < 0]] = k
+    splats, out = [], []
+    for k in range(len(windows)):
+        ids = np.flatnonzero(owner == k)
+        if len(ids) == 0:
+            continue
+        a = max(0, int(first[ids].min()) - frames)
+        b = min(n, int(last[ids].max()) + 1 + frames)
+        span = np.arange(a, b)
+        inside = (span[None] >= first[ids, None] - frames) & (
+            span[None] <= last[ids, None] + frames
+        )
+        splats.append(
+            TrackSplats(
+                span,
+                np.ascontiguousarray(tracks.xy[a:b, ids].transpose(1, 0, 2)),
+                tracks.visible[a:b, ids].T & inside,
+            )
+        )
+        out.append((total[ids] / count[ids]).astype(np.float32))
+    return splats, out
+
+
 def coarse_probabilities(
-    windows: list[WindowFeatures],
+    windows: list[WindowFeatures] | list[TrackSplats],
     probs: list[np.ndarray],
     n: int,
     height: int,
@@ -259,6 +318,9 @@ def coarse_probabilities(
     colour_sigma: float | None = None,
 ) -> np.ndarray:
     """Normalised-convolution splat of per-track probabilities: [N, H, W] float32 in [0, 1].
+
+    ``windows``: classified windows, or :func:`carried_splats`; ``probs``: a probability per track
+    of each.
 
     With ``guide`` ([N, H, W, 3] uint8 frames) and ``colour_sigma`` (a Lab distance), the splat is
     edge-aware (a joint bilateral filter): a track's weight at a pixel also falls off with the
@@ -299,14 +361,22 @@ def coarse_masks(
     probs: list[np.ndarray],
     frames: np.ndarray,
     cfg: SegmentationConfig,
+    tracks: Tracks | None = None,
 ) -> np.ndarray:
     """The coarse probability maps [N, H, W] of classified windows, splatted as the pipeline does
     (``cfg``'s splat width, evidence floor and edge-aware colour width, guided by ``frames``
-    [N, H, W, 3] uint8); shared by :func:`segment_video` and the trainer's pixel validation."""
+    [N, H, W, 3] uint8; with the clip's ``tracks``, each track's probability carried
+    ``cfg.carry_frames`` beyond its windows); shared by :func:`segment_video` and the trainers'
+    validation on single windows (no tracks: no carrying)."""
     n, height, width = frames.shape[:3]
+    splats, values = (
+        carried_splats(windows, probs, tracks, cfg.carry_frames)
+        if tracks is not None and cfg.carry_frames > 0
+        else (windows, probs)
+    )
     return coarse_probabilities(
-        windows,
-        probs,
+        splats,
+        values,
         n,
         height,
         width,
@@ -367,7 +437,7 @@ def coarse_evidence(
     )
     windows = video_features(tracks, cameras, depth, sem, feat_cfg)
     probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=progress)
-    return CoarseEvidence(frames, sem, coarse_masks(windows, probs, frames, cfg))
+    return CoarseEvidence(frames, sem, coarse_masks(windows, probs, frames, cfg, tracks))
 
 
 def segment_video(

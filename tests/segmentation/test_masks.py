@@ -8,8 +8,10 @@ from segmentation.features import FeatureConfig, WindowFeatures, video_features
 from segmentation.head import HeadConfig, HeadNetConfig, MaskHead, predict_masks
 from segmentation.masks import (
     SegmentationConfig,
+    carried_splats,
     classify_windows,
     coarse_evidence,
+    coarse_masks,
     coarse_probabilities,
     load_classifier,
     save_classifier,
@@ -60,6 +62,67 @@ def test_coarse_probabilities_are_zero_far_from_tracks():
     out = coarse_probabilities([wf], [p[keep]], 2, 40, 60, sigma=2.0)
     assert out[0, :, :18].min() > 0.99
     assert out[0, :, 35:].max() == 0.0
+
+
+def _still_tracks(n, xy):
+    """Tracks [n frames] that stay at the points ``xy`` [K, 2], visible in every frame."""
+    k = len(xy)
+    return Tracks(np.repeat(xy[None], n, 0).astype(np.float32), np.ones((n, k), bool))
+
+
+def _window_of(tracks, frames, ids):
+    t = np.asarray(frames)
+    xy = tracks.xy[t][:, ids].transpose(1, 0, 2)
+    k = len(ids)
+    return WindowFeatures(
+        t,
+        0,
+        np.asarray(ids),
+        xy,
+        tracks.visible[t][:, ids].T,
+        np.zeros((k, len(t), 1), np.float32),
+        np.zeros((k, 1), np.float32),
+    )
+
+
+def test_carried_splats_put_each_track_once_with_its_mean_beyond_its_windows():
+    tracks = _still_tracks(30, np.array([[5.0, 5.0], [15.0, 5.0], [25.0, 5.0]]))
+    tracks.visible[25:, 2] = False  # track 2 ends at frame 24
+    # window 0 (frames 0-9) classified tracks 0 and 1, window 1 (frames 5-14) tracks 1 and 2
+    w0 = _window_of(tracks, range(0, 10), [0, 1])
+    w1 = _window_of(tracks, range(5, 15), [1, 2])
+    probs = [np.array([0.9, 0.2], np.float32), np.array([0.6, 0.8], np.float32)]
+    splats, values = carried_splats([w0, w1], probs, tracks, frames=4)
+    # each track once, in the group of the first window that classified it
+    assert [len(v) for v in values] == [2, 1]
+    np.testing.assert_allclose(values[0], [0.9, 0.4])  # track 1: mean of 0.2 and 0.6
+    np.testing.assert_allclose(values[1], [0.8])
+    # track 0 (window 0: frames 0-9) reaches frame 13; track 1 (frames 0-14) frame 18;
+    # track 2 (frames 5-14) frame 18, and frame 1 before its window
+    s0, s1 = splats
+    seen0 = s0.frames[s0.visible[0]]
+    assert seen0.min() == 0 and seen0.max() == 13
+    assert s0.frames[s0.visible[1]].max() == 18
+    seen2 = s1.frames[s1.visible[0]]
+    assert seen2.min() == 1 and seen2.max() == 18
+    # carried beyond the clip's visibility nowhere: track 2 ends at frame 24 anyway (inside 18)
+    splats, _ = carried_splats([w0, w1], probs, tracks, frames=20)
+    assert splats[1].frames[splats[1].visible[0]].max() == 24
+    np.testing.assert_allclose(splats[0].xy[1, 3], [15.0, 5.0])
+
+
+def test_carrying_puts_a_windows_decision_in_frames_it_does_not_cover():
+    # a grid of tracks classified in frames 0-1 only: frame 2 has evidence when carried
+    wf, p = _grid_window(lambda xy: (xy[:, 0] < 30).astype(float))
+    n = 3
+    tracks = Tracks(np.repeat(wf.xy[:, :1].transpose(1, 0, 2), n, 0), np.ones((n, len(p)), bool))
+    frames = np.full((n, 40, 60, 3), 100, np.uint8)
+    plain = coarse_masks([wf], [p], frames, SegmentationConfig(carry_frames=0), tracks)
+    carried = coarse_masks([wf], [p], frames, SegmentationConfig(carry_frames=1), tracks)
+    assert not plain[2].any()
+    np.testing.assert_allclose(carried[2], carried[0], atol=1e-6)
+    np.testing.assert_allclose(carried[:2], plain[:2], atol=1e-6)
+    assert carried[2, 20, 10] > 0.95 and carried[2, 20, 50] < 0.05
 
 
 def test_edge_aware_splat_stops_at_colour_edges():
