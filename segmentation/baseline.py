@@ -9,6 +9,7 @@ closing. Masks come back at the input resolution.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -64,22 +65,40 @@ def baseline_masks(
     n, H, W = frames.shape[:3]
     if n < 2:
         raise ValueError("baseline_masks needs at least 2 frames")
-    w = min(cfg.width, W)
-    h = max(1, round(H * w / W))
-    grays = [_gray(f, (w, h)) for f in frames]
-    dis = _dis()
     k_open = np.ones((cfg.open_size, cfg.open_size), np.uint8)
     k_close = np.ones((cfg.close_size, cfg.close_size), np.uint8)
     out = np.zeros((n, H, W), bool)
-    for t in tqdm(range(n), desc="baseline", disable=not progress, leave=False):
-        res = np.full((h, w), np.inf, np.float32)
-        for s in (t - 1, t + 1):
-            if 0 <= s < n:
-                flow = dis.calc(grays[t], grays[s], None)
-                r = homography_residual(flow, ransac_px=cfg.ransac_px, grid_step=cfg.grid_step)
-                res = np.minimum(res, r)
+    for t, res in enumerate(residual_maps(frames, cfg, progress=progress)):
         m = (res > cfg.threshold_px).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k_open)
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k_close)
         out[t] = cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
     return out
+
+
+def residual_maps(
+    frames: np.ndarray, cfg: BaselineConfig | None = None, *, progress: bool = False
+) -> Iterator[np.ndarray]:
+    """frames [N, H, W, 3] uint8 (N >= 2) -> for each frame, [h, w] float32: per pixel, the
+    smaller of the residual flows (flow minus its homography's motion) towards the previous and
+    the next frame, in pixels at the working size (w = min(cfg.width, W)); the first and last
+    frames have one neighbour (a single frame gives zeros). One frame at a time, so that a long
+    clip needs no more memory."""
+    cfg = cfg or BaselineConfig()
+    n, H, W = frames.shape[:3]
+    w = min(cfg.width, W)
+    size = (w, max(1, round(H * w / W)))
+    dis = _dis()
+    grays = {}
+    for t in tqdm(range(n), desc="residual flow", disable=not progress, leave=False):
+        for s in (t - 1, t, t + 1):
+            if 0 <= s < n and s not in grays:
+                grays[s] = _gray(frames[s], size)
+        grays.pop(t - 2, None)
+        res = None
+        for s in (t - 1, t + 1):
+            if 0 <= s < n:
+                flow = dis.calc(grays[t], grays[s], None)
+                r = homography_residual(flow, ransac_px=cfg.ransac_px, grid_step=cfg.grid_step)
+                res = r if res is None else np.minimum(res, r)
+        yield np.zeros(size[::-1], np.float32) if res is None else res.astype(np.float32)

@@ -1,10 +1,15 @@
 """A learned mask head: the whole moving object from a frame and its coarse motion evidence.
 
-The head is a small convolutional decoder over three inputs that the masks stage already has:
+The head is a small convolutional decoder over inputs that the masks stage already has or makes
+from the frames:
 
 - the frozen backbone's semantic maps (``semantic_maps``, stride 8),
 - the frame,
-- the coarse probability map splatted from the trajectory classifier.
+- the coarse probability map splatted from the trajectory classifier,
+- with ``flow_cue``, the residual flow against the frame's dominant (homography) motion towards its
+  neighbours (:func:`flow_cue_maps`): dense motion evidence where the tracks are sparse or lost
+  (fast, articulated movers), which the head weighs against the other inputs (it is also high on
+  static parallax and on water).
 
 It gives a per-pixel probability that the pixel belongs to a moving object: the coarse map says
 *where* something moves, the image and the semantic features say *what the object is* (its whole
@@ -39,6 +44,11 @@ class HeadNetConfig:
     dim: int = 48  # channels of the stride-8 context part
     fine: int = 16  # channels of the stride-2 part
     dilations: tuple[int, ...] = (1, 2, 4, 8)  # the context convolutions (stride-8 pixels)
+    # a fourth input, the residual flow against the dominant (homography) motion
+    # (flow_cue_maps): dense motion evidence where the tracks are sparse or lost; False for heads
+    # trained without it
+    flow_cue: bool = False
+    flow_cue_unit: float = 0.0035  # its scale, a share of max(W, H): cue = 1 - exp(-r / unit)
 
 
 @dataclass
@@ -60,21 +70,29 @@ class MaskHead(nn.Module):
     def __init__(self, cfg: HeadNetConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or HeadNetConfig()
-        self.proj = nn.Conv2d(cfg.sem_channels + 4, cfg.dim, 1)
+        cues = 5 if cfg.flow_cue else 4  # image, coarse map (and the flow cue)
+        self.proj = nn.Conv2d(cfg.sem_channels + cues, cfg.dim, 1)
         self.context = nn.ModuleList(
             nn.Conv2d(cfg.dim, cfg.dim, 3, padding=d, dilation=d) for d in cfg.dilations
         )
         self.fine = nn.Sequential(
-            nn.Conv2d(cfg.dim + 4, cfg.fine, 3, padding=1),
+            nn.Conv2d(cfg.dim + cues, cfg.fine, 3, padding=1),
             nn.ReLU(inplace=True),
             nn.Conv2d(cfg.fine, cfg.fine, 3, padding=1),
             nn.ReLU(inplace=True),
             nn.Conv2d(cfg.fine, 1, 1),
         )
 
-    def forward(self, sem: torch.Tensor, image: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
-        """sem [B, C, h, w] (stride 8), image [B, 3, H, W] in [0, 1], prob [B, 1, H, W] in [0, 1]
-        -> logits [B, 1, ceil(H / 2), ceil(W / 2)]."""
+    def forward(
+        self,
+        sem: torch.Tensor,
+        image: torch.Tensor,
+        prob: torch.Tensor,
+        flow: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """sem [B, C, h, w] (stride 8), image [B, 3, H, W] in [0, 1], prob [B, 1, H, W] in [0, 1],
+        flow [B, 1, H, W] in [0, 1] (heads built with ``flow_cue``) -> logits
+        [B, 1, ceil(H / 2), ceil(W / 2)]."""
         if sem.shape[1] != self.cfg.sem_channels:
             raise ValueError(
                 f"MaskHead: semantic maps with {sem.shape[1]} channels, the head was built for "
@@ -82,7 +100,14 @@ class MaskHead(nn.Module):
             )
         h8, w8 = sem.shape[-2:]
         H, W = image.shape[-2:]
-        cue = torch.cat([image - 0.5, prob], 1)
+        if self.cfg.flow_cue != (flow is not None):
+            raise ValueError(
+                "MaskHead: this head was built "
+                + ("with" if self.cfg.flow_cue else "without")
+                + " the flow cue, and the call "
+                + ("lacks it" if self.cfg.flow_cue else "gives one")
+            )
+        cue = torch.cat([image - 0.5, prob] + ([flow] if flow is not None else []), 1)
         x = torch.cat([sem, F.adaptive_avg_pool2d(cue, (h8, w8))], 1)
         x = F.relu(self.proj(x))
         for conv in self.context:
@@ -162,15 +187,35 @@ def load_head(
 
 
 def head_inputs(
-    frames: np.ndarray, sem: np.ndarray, coarse: np.ndarray, device: torch.device | str = "cpu"
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """numpy frames [B, H, W, 3] uint8, sem [B, C, h, w], coarse [B, H, W] -> the head's float32
-    tensors."""
+    frames: np.ndarray,
+    sem: np.ndarray,
+    coarse: np.ndarray,
+    device: torch.device | str = "cpu",
+    flow: np.ndarray | None = None,
+) -> tuple[torch.Tensor, ...]:
+    """numpy frames [B, H, W, 3] uint8, sem [B, C, h, w], coarse [B, H, W] and optional flow cue
+    [B, H, W] -> the head's float32 tensors (sem, image, coarse[, flow])."""
     image = torch.from_numpy(np.ascontiguousarray(frames)).to(device)
     image = image.permute(0, 3, 1, 2).float() / 255.0
     s = torch.from_numpy(np.ascontiguousarray(sem)).to(device).float()
     p = torch.from_numpy(np.ascontiguousarray(coarse)).to(device).float()[:, None]
-    return s, image, p
+    if flow is None:
+        return s, image, p
+    return s, image, p, torch.from_numpy(np.ascontiguousarray(flow)).to(device).float()[:, None]
+
+
+def flow_cue_maps(frames: np.ndarray, unit: float = 0.0035) -> np.ndarray:
+    """The head's flow cue, [N, H, W] float16 in [0, 1): 1 - exp(-r / (unit * max(W, H))) for
+    the residual flow r (pixels) against the dominant motion towards the frame's neighbours
+    (``segmentation.baseline.residual_maps`` at the frames' own size)."""
+    from segmentation.baseline import BaselineConfig, residual_maps
+
+    n, H, W = frames.shape[:3]
+    scale = unit * max(W, H)
+    out = np.zeros((n, H, W), np.float16)
+    for t, r in enumerate(residual_maps(frames, BaselineConfig(width=W))):
+        out[t] = -np.expm1(-r / scale)
+    return out
 
 
 def supported_regions(mask: np.ndarray, coarse: np.ndarray, min_support: float) -> np.ndarray:
@@ -195,6 +240,7 @@ def predict_masks(
     sem: np.ndarray,  # [N, C, h, w] semantic maps (stride 8)
     coarse: np.ndarray,  # [N, H, W] coarse probabilities
     *,
+    flow: np.ndarray | None = None,  # [N, H, W] flow_cue_maps(frames); made here when needed
     batch: int = 8,
 ) -> np.ndarray:
     """The head's dynamic probability per pixel: [N, H, W] float32 in [0, 1]."""
@@ -204,12 +250,20 @@ def predict_masks(
             f"predict_masks: frames {frames.shape}, semantic maps {sem.shape} and coarse maps "
             f"{coarse.shape} disagree"
         )
+    if not head.cfg.flow_cue:
+        flow = None
+    elif flow is None:
+        flow = flow_cue_maps(frames, head.cfg.flow_cue_unit)
     device = next(head.parameters()).device
     out = np.zeros((n, H, W), np.float32)
     for i in range(0, n, batch):
-        s, image, p = head_inputs(
-            frames[i : i + batch], sem[i : i + batch], coarse[i : i + batch], device
+        x = head_inputs(
+            frames[i : i + batch],
+            sem[i : i + batch],
+            coarse[i : i + batch],
+            device,
+            None if flow is None else flow[i : i + batch],
         )
-        logits = F.interpolate(head(s, image, p), size=(H, W), mode="bilinear", align_corners=False)
-        out[i : i + len(p)] = torch.sigmoid(logits)[:, 0].cpu().numpy()
+        logits = F.interpolate(head(*x), size=(H, W), mode="bilinear", align_corners=False)
+        out[i : i + len(x[0])] = torch.sigmoid(logits)[:, 0].cpu().numpy()
     return out

@@ -57,7 +57,8 @@ class HeadTrainConfig:
     threads: int = 2
     cache: str = "out/mask_head_cache"
     out: str = "segmentation/weights/mask_head.pt"
-    network: HeadNetConfig = field(default_factory=HeadNetConfig)
+    # new heads see the flow cue (HeadNetConfig's own default, False, reads older weight files)
+    network: HeadNetConfig = field(default_factory=lambda: HeadNetConfig(flow_cue=True))
     data: SynthDataConfig = field(default_factory=SynthDataConfig)
 
 
@@ -71,12 +72,14 @@ class Sample:
     coarse: np.ndarray  # [n, H, W] float16
     gt: np.ndarray  # [n, H, W] float16 share of each pixel that is dynamic
     gt_full: np.ndarray | None = None  # [n, H0, W0] bool ground truth at its own size (scoring)
+    flow: np.ndarray | None = None  # [n, H, W] float16 flow cue (heads with network.flow_cue)
 
 
 def _save(path: Path, s: Sample, info: dict[str, Any]) -> None:
     arrays = dict(frames=s.frames, sem=s.sem, coarse=s.coarse, gt=s.gt)
-    if s.gt_full is not None:
-        arrays["gt_full"] = s.gt_full
+    for k in ("gt_full", "flow"):
+        if getattr(s, k) is not None:
+            arrays[k] = getattr(s, k)
     atomic_save_npz(path, **arrays, info=np.array(json.dumps(info, sort_keys=True)))
 
 
@@ -87,8 +90,8 @@ def _load(path: Path, name: str, info: dict[str, Any]) -> Sample | None:
     with np.load(path) as z:
         if json.loads(str(z["info"])) != info:
             return None
-        gt_full = z["gt_full"] if "gt_full" in z.files else None
-        return Sample(name, z["frames"], z["sem"], z["coarse"], z["gt"], gt_full)
+        opt = {k: z[k] for k in ("gt_full", "flow") if k in z.files}
+        return Sample(name, z["frames"], z["sem"], z["coarse"], z["gt"], **opt)
 
 
 def _stage_models(seg: SegmentationConfig):
@@ -108,6 +111,18 @@ def _area(masks: np.ndarray, width: int, height: int) -> np.ndarray:
     ).astype(np.float16)
 
 
+def _flow_key(cfg: HeadTrainConfig) -> dict[str, Any]:
+    """The cache key's part for the flow cue (empty without it, so that caches made before it
+    stay valid)."""
+    return {"flow_cue_unit": cfg.network.flow_cue_unit} if cfg.network.flow_cue else {}
+
+
+def _flow_cue(cfg: HeadTrainConfig, frames: np.ndarray) -> np.ndarray | None:
+    from segmentation.head import flow_cue_maps
+
+    return flow_cue_maps(frames, cfg.network.flow_cue_unit) if cfg.network.flow_cue else None
+
+
 def synthetic_samples(
     cfg: HeadTrainConfig, seg: SegmentationConfig | None = None, *, progress: bool = True
 ) -> list[Sample]:
@@ -123,7 +138,12 @@ def synthetic_samples(
     if cfg.synthetic_clips <= 0:
         return []
     model, feat_cfg, backbone, digest = _stage_models(seg)
-    key = {"data": to_dict(cfg.data), "classifier": digest, "frames": cfg.synthetic_frames}
+    key = {
+        "data": to_dict(cfg.data),
+        "classifier": digest,
+        "frames": cfg.synthetic_frames,
+        **_flow_key(cfg),
+    }
     folder = Path(cfg.cache) / "synthetic"
     out = []
     for i in tqdm(range(cfg.synthetic_clips), desc="generated clips", disable=not progress):
@@ -146,12 +166,14 @@ def synthetic_samples(
             frames = clip.video.frames[pick]
             sem = semantic_maps(backbone, torch.from_numpy(frames), stride=feat_cfg.sem_stride)
             gt = clip.video.gt_masks[pick]
+            flow = _flow_cue(cfg, clip.video.frames)  # each frame with its own neighbours
             s = Sample(
                 str(seed),
                 frames,
                 sem.numpy().astype(np.float16),
                 coarse[pick].astype(np.float16),
                 gt.astype(np.float16),
+                flow=None if flow is None else flow[pick],
             )
             _save(path, s, info)
         out.append(s)
@@ -188,6 +210,7 @@ def video_samples(
             "max_frames": cfg.max_frames,
             "segmentation": to_dict(seg),
             "root": str(Path(root).resolve()),
+            **_flow_key(cfg),
         }
         info["segmentation"].pop("head")  # the head's own settings do not change its inputs
         path = Path(cfg.cache) / "videos" / f"{name}.npz"
@@ -209,6 +232,7 @@ def video_samples(
                 ev.coarse.astype(np.float16),
                 _area(gt_full, W, H),
                 gt_full.astype(bool),
+                _flow_cue(cfg, ev.frames),
             )
             _save(path, s, info)
         out[name] = s
@@ -223,7 +247,7 @@ def _batch(
 ) -> tuple[torch.Tensor, ...]:
     """Random crops (aligned to the semantic maps' cells) and flips of the drawn frames."""
     ch, cw = cfg.crop
-    sems, frames, coarse, gts = [], [], [], []
+    sems, frames, coarse, gts, flows = [], [], [], [], []
     for s, j in pool:
         H, W = s.coarse.shape[1:]
         ch_, cw_ = min(ch, H // stride * stride), min(cw, W // stride * stride)
@@ -235,14 +259,26 @@ def _batch(
         co = s.coarse[j, y0 : y0 + ch_, x0 : x0 + cw_].astype(np.float32)
         gt = s.gt[j, y0 : y0 + ch_, x0 : x0 + cw_].astype(np.float32)
         co = np.clip(co, 0, 1) ** math.exp(rng.uniform(-cfg.coarse_gamma, cfg.coarse_gamma))
+        fl = None
+        if cfg.network.flow_cue:
+            if s.flow is None:
+                raise ValueError(f"sample {s.name} has no flow cue (its cache predates it)")
+            fl = s.flow[j, y0 : y0 + ch_, x0 : x0 + cw_].astype(np.float32)
         if rng.random() < 0.5:
             sem, fr, co, gt = sem[..., ::-1], fr[:, ::-1], co[:, ::-1], gt[:, ::-1]
+            fl = None if fl is None else fl[:, ::-1]
         sems.append(sem.astype(np.float32))
         frames.append(fr)
         coarse.append(co)
         gts.append(gt)
-    s, image, p = head_inputs(np.stack(frames), np.stack(sems), np.stack(coarse))
-    return s, image, p, torch.from_numpy(np.ascontiguousarray(np.stack(gts)))[:, None]
+        flows.append(fl)
+    x = head_inputs(
+        np.stack(frames),
+        np.stack(sems),
+        np.stack(coarse),
+        flow=np.stack(flows) if cfg.network.flow_cue else None,
+    )
+    return x, torch.from_numpy(np.ascontiguousarray(np.stack(gts)))[:, None]
 
 
 def head_loss(logits: torch.Tensor, gt: torch.Tensor, dice_weight: float) -> torch.Tensor:
@@ -289,10 +325,10 @@ def train_head(
             src = videos if rng.random() < share else synthetic
             s = src[int(rng.integers(len(src)))]
             pool.append((s, int(rng.integers(len(s.frames)))))
-        sem, image, prob, gt = _batch(pool, rng, cfg, stride)
+        x, gt = _batch(pool, rng, cfg, stride)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
-        loss = head_loss(head(sem, image, prob), gt, cfg.dice_weight)
+        loss = head_loss(head(*x), gt, cfg.dice_weight)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -335,7 +371,9 @@ def sample_masks(
     cfg = copy.deepcopy(seg)
     cfg.head.enabled = head is not None
     cfg.head.then_refine = refine
-    ev = CoarseEvidence(s.frames, s.sem.astype(np.float32), s.coarse.astype(np.float32))
+    ev = CoarseEvidence(
+        s.frames, s.sem.astype(np.float32), s.coarse.astype(np.float32), flow=s.flow
+    )
     return final_masks(ev, cfg, head=head)
 
 

@@ -394,6 +394,7 @@ class CoarseEvidence:
     frames: np.ndarray  # [N, H, W, 3] uint8
     sem: np.ndarray  # [N, C, h, w] float32 semantic maps (stride ``features.sem_stride``)
     coarse: np.ndarray  # [N, H, W] float32 splatted track probabilities
+    flow: np.ndarray | None = None  # [N, H, W] the head's flow cue when known (else made for it)
 
 
 def coarse_evidence(
@@ -512,7 +513,7 @@ def _final_and_motion(
             ev.frames, plain, segmenter, cfg.refine, features=ev.sem, progress=progress
         )
         return final, None
-    seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse) > cfg.head.threshold
+    seeds = predict_masks(head, ev.frames, ev.sem, ev.coarse, flow=ev.flow) > cfg.head.threshold
     if cfg.head.min_support is not None:
         seeds = np.stack(
             [supported_regions(m, c, cfg.head.min_support) for m, c in zip(seeds, plain)]

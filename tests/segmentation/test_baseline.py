@@ -2,7 +2,12 @@ import numpy as np
 import pytest
 import skimage.data
 
-from segmentation.baseline import BaselineConfig, baseline_masks, homography_residual
+from segmentation.baseline import (
+    BaselineConfig,
+    baseline_masks,
+    homography_residual,
+    residual_maps,
+)
 from segmentation.metrics import sequence_metrics
 
 
@@ -30,6 +35,21 @@ def test_baseline_finds_the_independently_moving_square():
     m = sequence_metrics(pred, gt)
     assert m["iou"] > 50, m
     assert m["acc"] > 90, m
+
+
+def test_residual_maps_are_large_on_the_mover_only():
+    frames, gt = _panning_clip()
+    res = np.stack(list(residual_maps(frames, BaselineConfig(width=200))))
+    assert res.shape == gt.shape and res.dtype == np.float32
+    inner = np.zeros_like(gt)
+    inner[:, 5:-5, 5:-5] = True  # away from the frame's border, where the flow is unreliable
+    assert np.median(res[gt]) > 2.0 > 0.5 > np.median(res[~gt & inner])
+    # half the working width: residuals in the pixels of that size
+    half = np.stack(list(residual_maps(frames, BaselineConfig(width=100))))
+    assert half.shape == (4, 60, 100)
+    assert np.median(half[:, 10:35, 35:60]) == pytest.approx(np.median(res[gt]) / 2, rel=0.35)
+    # one frame: no neighbour, no residual
+    assert not np.any(next(residual_maps(frames[:1])))
 
 
 def test_homography_residual_is_zero_for_a_pure_homography():

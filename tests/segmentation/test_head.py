@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from segmentation.head import (
     HeadConfig,
     HeadNetConfig,
     MaskHead,
+    flow_cue_maps,
     load_head,
     predict_masks,
     save_head,
@@ -57,6 +60,33 @@ def test_head_weights_round_trip_and_errors(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a model")
     with pytest.raises(ValueError, match="bad.pt"):
         load_head(tmp_path / "bad.pt")
+
+
+def test_a_head_with_the_flow_cue_needs_it_and_makes_it(tmp_path):
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(SMALL, flow_cue=True)
+    head = MaskHead(cfg).eval()
+    frames, sem, coarse = _inputs(n=3)
+    flow = flow_cue_maps(frames, cfg.flow_cue_unit)
+    assert flow.shape == coarse.shape and flow.min() >= 0 and flow.max() < 1
+    # made from the frames when not given
+    made = predict_masks(head, frames, sem, coarse)
+    np.testing.assert_array_equal(made, predict_masks(head, frames, sem, coarse, flow=flow))
+    other = predict_masks(head, frames, sem, coarse, flow=np.ones_like(flow))
+    assert not np.allclose(other, predict_masks(head, frames, sem, coarse, flow=flow))
+    t = [torch.from_numpy(a) for a in (sem, np.zeros((3, 3, 40, 56), np.float32))]
+    with pytest.raises(ValueError, match="lacks it"):
+        head(*t, torch.zeros(3, 1, 40, 56))
+    with pytest.raises(ValueError, match="gives one"):
+        MaskHead(SMALL)(*t, torch.zeros(3, 1, 40, 56), torch.zeros(3, 1, 40, 56))
+    save_head(tmp_path / "f.pt", head, {})
+    assert load_head(tmp_path / "f.pt")[0].cfg.flow_cue
+    # a file from before the flow cue (no such key) is a head without it
+    save_head(tmp_path / "old.pt", MaskHead(SMALL), {})
+    old = torch.load(tmp_path / "old.pt", weights_only=True)
+    del old["network"]["flow_cue"]
+    torch.save(old, tmp_path / "old.pt")
+    assert not load_head(tmp_path / "old.pt")[0].cfg.flow_cue
 
 
 def test_shipped_head_fits_the_shipped_backbone():
@@ -163,6 +193,31 @@ def test_training_is_deterministic_and_learns_the_whole_object():
             iou_coarse.append((base & g).sum() / (base | g).sum())
     # the coarse map covers half of each square (IoU 0.5); the head grows it to the square
     assert np.mean(iou_head) > 0.75 > 0.55 > np.mean(iou_coarse)
+
+
+def test_training_uses_the_flow_cue():
+    """Flat frames and empty coarse maps: only the flow cue marks the squares."""
+
+    def samples(n, seed):
+        out = []
+        for s in _square_samples(n, seed):
+            flat, empty = np.full_like(s.frames, 40), np.zeros_like(s.coarse)
+            out.append(dataclasses.replace(s, frames=flat, coarse=empty, flow=s.gt.copy()))
+        return out
+
+    net = dataclasses.replace(SMALL, flow_cue=True)
+    cfg = HeadTrainConfig(steps=250, batch=4, crop=(48, 64), lr=2e-2, warmup=5, network=net)
+    head, _ = train_head(cfg, samples(6, 0), [], progress=False)
+    ious = []
+    for s in samples(2, 1):
+        prob = predict_masks(
+            head, s.frames, s.sem.astype(np.float32), s.coarse.astype(np.float32), flow=s.flow
+        )
+        for pred, g in zip(prob > 0.5, s.gt > 0.5):
+            ious.append((pred & g).sum() / (pred | g).sum())
+    assert np.mean(ious) > 0.75
+    with pytest.raises(ValueError, match="no flow cue"):
+        train_head(cfg, _square_samples(1, 0), [], progress=False)
 
 
 def test_fold_head_names_the_missing_file(tmp_path):
