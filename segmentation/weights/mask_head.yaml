@@ -28,6 +28,8 @@ network:
   - 2
   - 4
   - 8
+  flow_cue: true
+  flow_cue_unit: 0.0035
 data:
   num_frames: 10
   computed_lead_frames: 5
