@@ -284,8 +284,10 @@ def carried_splats(
         np.maximum.at(last, ids, int(wf.frames[-1]))
         owner[ids[owner[ids] < 0]] = k
     splats, out = [], []
+    order = np.argsort(owner, kind="stable")  # each window's tracks together, ascending ids
+    bounds = np.searchsorted(owner[order], np.arange(len(windows) + 1))
     for k in range(len(windows)):
-        ids = np.flatnonzero(owner == k)
+        ids = order[bounds[k] : bounds[k + 1]]
         if len(ids) == 0:
             continue
         a = max(0, int(first[ids].min()) - frames)
