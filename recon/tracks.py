@@ -225,23 +225,36 @@ def _cells(xy: np.ndarray, width: int, height: int, nx: int, ny: int) -> np.ndar
 
 
 class _TrackStore:
-    """Growing [N, K] storage of track positions."""
+    """Track positions as they are found, frame by frame (the live tracks' ids and positions),
+    made [N, K] once at the end: no copy of the whole store when new tracks are seeded."""
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.xy = np.full((n, 0, 2), np.nan, np.float32)
-        self.visible = np.zeros((n, 0), bool)
+        self.count = 0
         self.start = np.zeros(0, np.int64)
+        self._rows: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
 
     def add(self, t: int, xy: np.ndarray) -> np.ndarray:
-        k0, k = self.xy.shape[1], len(xy)
-        if k:
-            self.xy = np.concatenate([self.xy, np.full((self.n, k, 2), np.nan, np.float32)], axis=1)
-            self.visible = np.concatenate([self.visible, np.zeros((self.n, k), bool)], axis=1)
-            self.start = np.concatenate([self.start, np.full(k, t)])
-        self.xy[t, k0:] = xy
-        self.visible[t, k0:] = True
-        return np.arange(k0, k0 + k)
+        ids = np.arange(self.count, self.count + len(xy))
+        self.count += len(xy)
+        self.start = np.concatenate([self.start, np.full(len(xy), t)])
+        self.put(t, ids, xy)
+        return ids
+
+    def put(self, t: int, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Tracks ``ids`` are visible at ``xy`` in frame ``t`` (arrays not modified afterwards)."""
+        if len(ids):
+            self._rows[t].append((ids, xy))
+
+    def tracks(self) -> Tracks:
+        xy = np.full((self.n, self.count, 2), np.nan, np.float32)
+        visible = np.zeros((self.n, self.count), bool)
+        for t in range(self.n):
+            for ids, pos in self._rows[t]:
+                xy[t, ids] = pos
+                visible[t, ids] = True
+            self._rows[t] = []
+        return Tracks(xy, visible)
 
 
 def _cached_flow(
@@ -310,8 +323,7 @@ def compute_tracks(
         if cfg.max_length is not None:
             ok &= (t + 1 - store.start[live]) < cfg.max_length
         live, pos, anchor_pos = live[ok], new[ok], anchor_pos[ok]
-        store.xy[t + 1, live] = pos
-        store.visible[t + 1, live] = True
+        store.put(t + 1, live, pos)
         if (t + 1) % cfg.window == 0:  # new window: re-anchor, and re-seed empty cells
             if cfg.reseed:
                 occupied = np.zeros(nx * ny, bool)
@@ -323,4 +335,4 @@ def compute_tracks(
                     live = np.concatenate([live, store.add(t + 1, seeds)])
                     pos = np.concatenate([pos, seeds])
             anchor_t, anchor_pos, chain = t + 1, pos.copy(), None
-    return Tracks(store.xy, store.visible)
+    return store.tracks()
