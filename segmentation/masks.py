@@ -33,7 +33,7 @@ from tqdm import tqdm
 from recon.tracks import pixels_at_tracks
 from recon.types import Cameras, Depth, Masks, Tracks, Video
 from segmentation.backbone import BackboneConfig, build_backbone, semantic_maps
-from segmentation.features import FeatureConfig, WindowFeatures, video_features
+from segmentation.features import FeatureConfig, WindowFeatures, window_features, window_starts
 from segmentation.head import (
     HeadConfig,
     MaskHead,
@@ -438,9 +438,23 @@ def coarse_evidence(
         .cpu()
         .numpy()
     )
-    windows = video_features(tracks, cameras, depth, sem, feat_cfg)
-    probs = classify_windows(model, windows, max_tracks=cfg.max_tracks, progress=progress)
+    # window by window: a window's feature trajectories are dropped once it is classified (the
+    # splat needs only its tracks' positions), so that a long clip does not hold them all
+    windows, probs = [], []
+    starts = window_starts(n, feat_cfg.window, feat_cfg.stride)
+    for start in tqdm(starts, desc="classify", disable=not progress, leave=False):
+        wf = window_features(tracks, cameras, depth, sem, start, feat_cfg)
+        probs += classify_windows(model, [wf], max_tracks=cfg.max_tracks)
+        windows.append(positions_only(wf))
     return CoarseEvidence(frames, sem, coarse_masks(windows, probs, frames, cfg, tracks))
+
+
+def positions_only(wf: WindowFeatures) -> WindowFeatures:
+    """The window without its feature trajectories and semantic components (zero channels)."""
+    k, t = wf.visible.shape
+    return dataclasses.replace(
+        wf, traj=np.zeros((k, t, 0), np.float32), sem=np.zeros((k, 0), np.float32)
+    )
 
 
 def segment_video(

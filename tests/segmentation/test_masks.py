@@ -284,3 +284,20 @@ def test_classify_windows_splits_large_windows(scene):
     assert not np.allclose(
         split[0], whole[0], atol=1e-4
     )  # the tracks of a call attend to each other
+
+
+def test_coarse_evidence_classifies_window_by_window_as_the_whole_clip_would(scene):
+    """The masks stage drops each window's features once it is classified: the coarse maps are
+    those of all the windows' features classified together."""
+    tracks, cams, depth, _ = scene(n=14)
+    frames = np.random.default_rng(0).integers(0, 255, (14, cams.height, cams.width, 3), np.uint8)
+    video = Video(frames, [f"{i}" for i in range(14)])
+    torch.manual_seed(0)
+    model = TrajectoryClassifier(NetworkConfig(dim=32, clusters=4, sem_dim=16)).eval()
+    cfg = SegmentationConfig(features=FeatureConfig(window=6, stride=3), carry_frames=2)
+    ev = coarse_evidence(video, tracks, cams, depth, cfg, model=model)
+    wins = video_features(tracks, cams, depth, ev.sem, cfg.features)
+    assert len(wins) >= 3
+    whole = coarse_masks(wins, classify_windows(model, wins), frames, cfg, tracks)
+    np.testing.assert_array_equal(ev.coarse, whole)
+    assert ev.coarse.max() > 0
