@@ -137,6 +137,10 @@ class CameraConfig:
     # fitted to them: a share of the tracks (track_support) at most this much lower (a model of a
     # moving object that covers much of the image passes the other checks; docs/cameras.md)
     track_path_max_gap: float = 0.2
+    # when no path passes its checks (the poses are approximate), the pipeline estimates the
+    # cameras again without the pixels that its masks stage marks as moving on those poses
+    # (stillsplat.pipeline; docs/cameras.md)
+    masks_pass: bool = True
     seed: int = 0
     # COLMAP threads: 1 gives the same cameras on every run (-1 = all cores, faster, not repeatable)
     num_threads: int = 1

@@ -321,6 +321,72 @@ class Pipeline:
             return Tracks(xy=d["xy"], visible=d["visible"])
 
     def stage_cameras(self, video: Video, tracks: Tracks) -> tuple[Cameras, SparsePoints]:
+        """The cameras. With ``cameras.masks_pass`` (predicted masks), a first estimate in
+        ``OUT/cache/cameras_first``; when it is approximate (no structure-from-motion path passed
+        its checks), the depth and masks on it and a second estimate without what moves. The
+        final cameras' stage depends on the masks' settings only in that case."""
+        if not self._masks_pass():
+            cams, pts = self._estimate_cameras(video, tracks, "cameras", self.out)
+            return self._final_cameras(cams, pts)
+        first_dir = self.out / "cache" / "cameras_first"
+        first, first_pts = self._estimate_cameras(video, tracks, "cameras_first", first_dir)
+        again = first.info.get("reliable") is False
+        fp = fingerprint(
+            "cameras",
+            self.fp["cameras_first"],
+            [self.fp["tracks"], self._masks_fingerprint_parts()] if again else None,
+        )
+        self.fp["cameras"] = fp
+
+        def run() -> dict:
+            cams, pts = first, first_pts
+            if again:
+                cams, pts = self._cameras_without_moving(video, tracks, first, first_pts)
+            return self._write_cameras(cams, pts, tracks, self.out, colmap=True)
+
+        self.runner.run("cameras", fp, self._camera_files(self.out, colmap=True), run)
+        return self._final_cameras(*self._read_cameras(self.out))
+
+    @staticmethod
+    def _camera_files(folder: Path, *, colmap: bool) -> list[Path]:
+        files = [folder / "cameras.json", folder / "points.npz"]
+        return files + [folder / "colmap"] if colmap else files
+
+    @staticmethod
+    def _read_cameras(folder: Path) -> tuple[Cameras, SparsePoints]:
+        cams = Cameras.load(folder / "cameras.json")
+        with np.load(folder / "points.npz") as d:
+            return cams, SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
+
+    def _final_cameras(self, cams: Cameras, pts: SparsePoints) -> tuple[Cameras, SparsePoints]:
+        self._camera_notes(cams)  # also when the stage is reused
+        return cams, pts
+
+    def _write_cameras(
+        self, cams: Cameras, pts: SparsePoints, tracks: Tracks, folder: Path, *, colmap: bool
+    ) -> dict:
+        from recon.colmap_io import write_colmap_text
+
+        support = track_support_of(tracks.xy, tracks.visible, cams.K, cams.T_cam_world, pts.xyz)
+        cams.info["track_support"] = support
+        folder.mkdir(parents=True, exist_ok=True)
+        cams.save(folder / "cameras.json")
+        atomic_save_npz(folder / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
+        if colmap:
+            with atomic_dir(folder / "colmap") as tmp:
+                write_colmap_text(tmp / "sparse" / "0", cams, pts)
+        return {
+            "path": cams.info.get("path"),
+            "points": len(pts.xyz),
+            "track_ba": cams.info.get("track_ba"),
+            "track_support": {k: support[k] for k in ("cameras", "fundamental")},
+        }
+
+    def _estimate_cameras(
+        self, video: Video, tracks: Tracks, name: str, folder: Path
+    ) -> tuple[Cameras, SparsePoints]:
+        """The stage ``name`` that estimates the cameras (or takes the scene's, or copies them
+        from ``geometry_from``) into ``folder``."""
         use_gt = self.cfg.masks == "gt" and self.geometry_from is None
         fp = fingerprint(
             "cameras",
@@ -330,8 +396,8 @@ class Pipeline:
             str(self.geometry_from),
             self.fp["tracks"] if self.cfg.cameras.track_ba.enabled else None,
         )
-        self.fp["cameras"] = fp
-        files = [self.out / "cameras.json", self.out / "points.npz", self.out / "colmap"]
+        self.fp[name] = fp
+        colmap = folder == self.out
 
         def run() -> dict:
             if self._geometry_source("cameras", ["cameras.json", "points.npz", "colmap"]):
@@ -356,26 +422,65 @@ class Pipeline:
                         progress=not self.quiet,
                         tracks=tracks,
                     )
-            from recon.colmap_io import write_colmap_text
+            return self._write_cameras(cams, pts, tracks, folder, colmap=colmap)
 
-            support = track_support_of(tracks.xy, tracks.visible, cams.K, cams.T_cam_world, pts.xyz)
-            cams.info["track_support"] = support
-            cams.save(self.out / "cameras.json")
-            atomic_save_npz(self.out / "points.npz", xyz=pts.xyz, rgb=pts.rgb, error=pts.error)
-            with atomic_dir(self.out / "colmap") as tmp:
-                write_colmap_text(tmp / "sparse" / "0", cams, pts)
-            return {
-                "path": cams.info.get("path"),
-                "points": len(pts.xyz),
-                "track_ba": cams.info.get("track_ba"),
-                "track_support": {k: support[k] for k in ("cameras", "fundamental")},
-            }
+        self.runner.run(name, fp, self._camera_files(folder, colmap=colmap), run)
+        return self._read_cameras(folder)
 
-        self.runner.run("cameras", fp, files, run)
-        cams = Cameras.load(self.out / "cameras.json")
-        self._camera_notes(cams)  # also when the stage is reused
-        with np.load(self.out / "points.npz") as d:
-            pts = SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
+    def _masks_pass(self) -> bool:
+        """Whether approximate cameras are estimated again with the predicted masks."""
+        return (
+            self.cfg.cameras.masks_pass
+            and self.cfg.masks == "pred"
+            and self.geometry_from is None
+            and self._scene.cameras is None
+        )
+
+    def _masks_fingerprint_parts(self) -> list:
+        """What the depth and masks on given cameras depend on besides the frames and tracks."""
+        seg = self.cfg.segmentation
+        head = seg.head
+        return [
+            to_dict(self.cfg.depth),
+            to_dict(seg),
+            weights_digest(seg.weights),
+            weights_digest(head_weights_path(head)) if head.enabled else None,
+        ]
+
+    def _cameras_without_moving(
+        self, video: Video, tracks: Tracks, first: Cameras, first_pts: SparsePoints
+    ) -> tuple[Cameras, SparsePoints]:
+        """No structure-from-motion path passed its checks: the depth and masks on the first
+        (approximate) poses, then the cameras again without what those masks mark as moving.
+        The second estimate is kept when it passes its checks; ``cameras.json`` records both."""
+        self._log("[cameras] no path passed its checks: estimating again without what moves")
+        same_flow = self.cfg.depth.flow == self.cfg.tracks.flow
+        depth = estimate_depth(
+            video.frames, first, self.cfg.depth, flows=self.flows if same_flow else None
+        )
+        masks = segment_video(video, tracks, first, depth, self.cfg.segmentation).final
+        scratch = tempfile.TemporaryDirectory(prefix=".sfm.", suffix=".tmp", dir=self.out / "cache")
+        with scratch as workdir:
+            cams, pts = estimate_cameras(
+                video,
+                self.cfg.cameras,
+                masks=masks,
+                workdir=workdir,
+                progress=not self.quiet,
+                tracks=tracks,
+            )
+        accepted = cams.info.get("reliable") is not False
+        record = {
+            "why": "no structure-from-motion path passed its checks without masks",
+            "dynamic_frac": round(float(masks.mean()), 4),
+            "accepted": accepted,
+            "first": {k: first.info.get(k) for k in ("path", "reason")},
+            "second": {k: cams.info.get(k) for k in ("path", "reason")},
+        }
+        if not accepted:
+            first.info["masks_pass"] = record
+            return first, first_pts
+        cams.info["masks_pass"] = record
         return cams, pts
 
     def _camera_notes(self, cams: Cameras) -> None:

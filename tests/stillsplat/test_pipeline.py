@@ -304,6 +304,48 @@ def test_masks_rerun_when_the_weights_file_changes(tmp_path, capsys):
     assert "[masks] running" in capsys.readouterr().out
 
 
+def test_approximate_cameras_are_estimated_again_without_what_moves(tmp_path, capsys, monkeypatch):
+    real = pipeline_module.estimate_cameras
+    calls = []
+    second_passes = [True]
+
+    def spy(video, cfg, *, masks=None, **kw):
+        calls.append(masks)
+        cams, pts = real(video, cfg, masks=masks, **kw)
+        # the first estimate as when no path passes its checks, the second as it passes them
+        cams.info["reliable"] = masks is not None and second_passes[0]
+        return cams, pts
+
+    monkeypatch.setattr(pipeline_module, "estimate_cameras", spy)
+    scene = tiny_clip(tmp_path, seed=1, num_objects=1)
+    out = tmp_path / "out"
+    run_pipeline(scene, out, tiny_cfg(), quiet=True)
+    # the second estimate is given the masks that the masks stage makes on the first one
+    assert len(calls) == 2 and calls[0] is None
+    assert calls[1].shape == (6, 72, 128) and calls[1].dtype == bool
+    record = Cameras.load(out / "cameras.json").info["masks_pass"]
+    assert record["accepted"] and record["dynamic_frac"] == round(float(calls[1].mean()), 4)
+    assert Cameras.load(out / "cache" / "cameras_first" / "cameras.json").info["reliable"] is False
+    # a rerun reuses both; another masks setting estimates the second one again, not the first
+    run_pipeline(scene, out, tiny_cfg())
+    assert len(calls) == 2 and "[cameras] reusing" in capsys.readouterr().out
+    run_pipeline(scene, out, tiny_cfg("segmentation.threshold=0.6"), quiet=True)
+    assert len(calls) == 3 and calls[2] is not None
+    # a second estimate that fails its checks as well leaves the first one
+    second_passes[0] = False
+    run_pipeline(scene, out, tiny_cfg("segmentation.threshold=0.7"), quiet=True)
+    kept = Cameras.load(out / "cameras.json")
+    first = Cameras.load(out / "cache" / "cameras_first" / "cameras.json")
+    assert len(calls) == 4 and not kept.info["masks_pass"]["accepted"]
+    np.testing.assert_array_equal(kept.T_cam_world, first.T_cam_world)
+    # without the second estimate, or with reliable first cameras, the masks settings do not
+    # reach the cameras
+    monkeypatch.setattr(pipeline_module, "estimate_cameras", real)
+    run_pipeline(scene, tmp_path / "plain", tiny_cfg("cameras.masks_pass=false"), quiet=True)
+    assert "masks_pass" not in Cameras.load(tmp_path / "plain" / "cameras.json").info
+    assert not (tmp_path / "plain" / "cache" / "cameras_first").exists()
+
+
 @pytest.mark.slow
 def test_cameras_that_leave_out_the_parallax_are_reported(tmp_path, capsys):
     scene = tiny_clip(tmp_path, seed=1, num_objects=1, camera_motion="sideways", num_frames=12)
