@@ -407,25 +407,27 @@ class Pipeline:
                 cams, pts = scene.cameras, scene.points
                 cams.info.setdefault("path", "colmap_model")
             else:
-                masks = video.gt_masks if use_gt else None
-                # COLMAP's scratch folder lives in OUT/cache, named as the other temporary files
-                # so that a later run removes it when a kill leaves it behind
-                scratch = tempfile.TemporaryDirectory(
-                    prefix=".sfm.", suffix=".tmp", dir=self.out / "cache"
-                )
-                with scratch as workdir:
-                    cams, pts = estimate_cameras(
-                        video,
-                        self.cfg.cameras,
-                        masks=masks,
-                        workdir=workdir,
-                        progress=not self.quiet,
-                        tracks=tracks,
-                    )
+                cams, pts = self._sfm(video, tracks, video.gt_masks if use_gt else None)
             return self._write_cameras(cams, pts, tracks, folder, colmap=colmap)
 
         self.runner.run(name, fp, self._camera_files(folder, colmap=colmap), run)
         return self._read_cameras(folder)
+
+    def _sfm(
+        self, video: Video, tracks: Tracks, masks: np.ndarray | None
+    ) -> tuple[Cameras, SparsePoints]:
+        """``estimate_cameras`` with COLMAP's scratch folder in OUT/cache, named as the other
+        temporary files so that a later run removes it when a kill leaves it behind."""
+        scratch = tempfile.TemporaryDirectory(prefix=".sfm.", suffix=".tmp", dir=self.out / "cache")
+        with scratch as workdir:
+            return estimate_cameras(
+                video,
+                self.cfg.cameras,
+                masks=masks,
+                workdir=workdir,
+                progress=not self.quiet,
+                tracks=tracks,
+            )
 
     def _masks_pass(self) -> bool:
         """Whether approximate cameras are estimated again with the predicted masks."""
@@ -459,16 +461,7 @@ class Pipeline:
             video.frames, first, self.cfg.depth, flows=self.flows if same_flow else None
         )
         masks = segment_video(video, tracks, first, depth, self.cfg.segmentation).final
-        scratch = tempfile.TemporaryDirectory(prefix=".sfm.", suffix=".tmp", dir=self.out / "cache")
-        with scratch as workdir:
-            cams, pts = estimate_cameras(
-                video,
-                self.cfg.cameras,
-                masks=masks,
-                workdir=workdir,
-                progress=not self.quiet,
-                tracks=tracks,
-            )
+        cams, pts = self._sfm(video, tracks, masks)
         accepted = cams.info.get("reliable") is not False
         record = {
             "why": "no structure-from-motion path passed its checks without masks",
