@@ -327,14 +327,17 @@ class Pipeline:
         final cameras' stage depends on the masks' settings only in that case."""
         if not self._masks_pass():
             cams, pts = self._estimate_cameras(video, tracks, "cameras", self.out)
-            return self._final_cameras(cams, pts)
+            self._camera_notes(cams)  # also when the stage is reused
+            return cams, pts
         first_dir = self.out / "cache" / "cameras_first"
         first, first_pts = self._estimate_cameras(video, tracks, "cameras_first", first_dir)
         again = first.info.get("reliable") is False
         fp = fingerprint(
             "cameras",
             self.fp["cameras_first"],
-            [self.fp["tracks"], self._masks_fingerprint_parts()] if again else None,
+            [self.fp["tracks"], to_dict(self.cfg.depth), *self._segmentation_parts()]
+            if again
+            else None,
         )
         self.fp["cameras"] = fp
 
@@ -345,7 +348,9 @@ class Pipeline:
             return self._write_cameras(cams, pts, tracks, self.out, colmap=True)
 
         self.runner.run("cameras", fp, self._camera_files(self.out, colmap=True), run)
-        return self._final_cameras(*self._read_cameras(self.out))
+        cams, pts = self._read_cameras(self.out)
+        self._camera_notes(cams)
+        return cams, pts
 
     @staticmethod
     def _camera_files(folder: Path, *, colmap: bool) -> list[Path]:
@@ -357,10 +362,6 @@ class Pipeline:
         cams = Cameras.load(folder / "cameras.json")
         with np.load(folder / "points.npz") as d:
             return cams, SparsePoints(xyz=d["xyz"], rgb=d["rgb"], error=d["error"])
-
-    def _final_cameras(self, cams: Cameras, pts: SparsePoints) -> tuple[Cameras, SparsePoints]:
-        self._camera_notes(cams)  # also when the stage is reused
-        return cams, pts
 
     def _write_cameras(
         self, cams: Cameras, pts: SparsePoints, tracks: Tracks, folder: Path, *, colmap: bool
@@ -438,15 +439,14 @@ class Pipeline:
             and self._scene.cameras is None
         )
 
-    def _masks_fingerprint_parts(self) -> list:
-        """What the depth and masks on given cameras depend on besides the frames and tracks."""
+    def _segmentation_parts(self) -> list:
+        """What predicted masks depend on besides their inputs: the settings and the weights'
+        content, not only their path (retrained weights replace the shipped file)."""
         seg = self.cfg.segmentation
-        head = seg.head
         return [
-            to_dict(self.cfg.depth),
             to_dict(seg),
             weights_digest(seg.weights),
-            weights_digest(head_weights_path(head)) if head.enabled else None,
+            weights_digest(head_weights_path(seg.head)) if seg.head.enabled else None,
         ]
 
     def _cameras_without_moving(
@@ -527,14 +527,8 @@ class Pipeline:
 
     def stage_masks(self, video: Video, tracks: Tracks, cameras: Cameras, depth: Depth) -> Masks:
         mode = self.cfg.masks
-        seg_cfg = to_dict(self.cfg.segmentation) if mode == "pred" else None
-        # the weights' content, not only their path: retrained weights replace the shipped file
-        weights = weights_digest(self.cfg.segmentation.weights) if mode == "pred" else None
-        head = self.cfg.segmentation.head
-        head_weights = (
-            weights_digest(head_weights_path(head)) if mode == "pred" and head.enabled else None
-        )
-        fp = fingerprint("masks", mode, self.fp["depth"], seg_cfg, weights, head_weights)
+        parts = self._segmentation_parts() if mode == "pred" else [None, None, None]
+        fp = fingerprint("masks", mode, self.fp["depth"], *parts)
         self.fp["masks"] = fp
         n, H, W = len(video), video.height, video.width
         files = [self.out / "masks", self.out / "masks_coarse", self.out / "masks.npz"]
